@@ -1,0 +1,1 @@
+"""Value targets and update rules (SPEC §3, §7)."""

@@ -1,0 +1,147 @@
+"""The ``rivc`` command: ``rivc train`` and ``rivc eval``.
+
+``rivc train`` options are generated from :class:`rivc.config.TrainConfig`, so ``--help`` and
+the config cannot disagree. A value given on the command line overrides the preset's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import types
+import typing
+from dataclasses import fields
+from pathlib import Path
+
+from rivc.config import PRESETS, TrainConfig, preset
+
+_SKIP = {"preset"}
+
+
+def _field_type(f) -> tuple[type, bool]:
+    """(element type, is a tuple) of a config field, unwrapping ``X | None``."""
+    hints = typing.get_type_hints(TrainConfig)
+    t = hints[f.name]
+    if isinstance(t, types.UnionType) or typing.get_origin(t) is typing.Union:
+        t = next(a for a in typing.get_args(t) if a is not type(None))
+    if typing.get_origin(t) is tuple:
+        return typing.get_args(t)[0], True
+    return t, False
+
+
+def _add_config_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("config (override the preset; defaults shown are cartpole-quick's)")
+    base = preset("cartpole-quick")
+    for f in fields(TrainConfig):
+        if f.name in _SKIP:
+            continue
+        typ, many = _field_type(f)
+        default = getattr(base, f.name)
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        g.add_argument(
+            f"--{f.name.replace('_', '-')}",
+            dest=f.name,
+            type=typ,
+            nargs="+" if many else None,
+            default=None,
+            metavar=f.name.upper(),
+            help=f"{f.metadata['help']} [default: {shown}]",
+        )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rivc",
+        description="Robust Iterative Value Conversion: train SNN policies by deep RL.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train a policy (default: the cartpole-quick preset)",
+                       description="Run Algorithm 1; every sample is collected by the SNN.")
+    t.add_argument("--preset", default="cartpole-quick",
+                   help=f"starting values, one of {sorted(PRESETS)} [default: cartpole-quick]")
+    t.add_argument("--out", type=Path, default=None,
+                   help="run directory to create [default: runs/<env>__<method>__<seed>__<time>]")
+    t.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="continue the run in DIR from its last completed iteration "
+                        "(only --iterations may be changed)")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_config_options(t)
+
+    e = sub.add_parser("eval", help="run a saved SNN (and its QNN) policy for N episodes",
+                       description="Episodes with the run's saved SNN and QNN policies, the "
+                                   "rewards of each, and the argmax agreement on the SNN's "
+                                   "states.")
+    e.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
+    e.add_argument("--episodes", type=int, default=10, help="episodes per policy [default: 10]")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the episodes [default: 12345]")
+    e.add_argument("--greedy", action="store_true",
+                   help="take argmax actions instead of sampling softmax(β·P)")
+    e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    return parser
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    out = {}
+    for f in fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if f.name not in _SKIP and v is not None:
+            out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from rivc.run import default_run_dir, resume, train
+
+    progress = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    over = _overrides(args)
+    if args.resume is not None:
+        extra = sorted(set(over) - {"iterations"})
+        if extra or args.out is not None:
+            raise ValueError(f"--resume continues a run with its own config; cannot also set "
+                             f"{extra or ['--out']} (only --iterations)")
+        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=progress)
+    else:
+        cfg = preset(args.preset, **over)
+        run_dir = train(cfg, args.out or default_run_dir(cfg), progress=progress)
+    print(f"done: {run_dir}")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from rivc.evaluate import evaluate
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
+    res = evaluate(args.run_dir, episodes=args.episodes, seed=args.seed, greedy=args.greedy)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    for name in ("snn", "qnn"):
+        r = res[name]
+        print(f"{name.upper()} policy: reward {r['mean']:.1f} ± {r['std']:.1f} over "
+              f"{len(r['returns'])} episodes: {' '.join(f'{x:.0f}' for x in r['returns'])}")
+    print(f"agreement (argmax QNN == SNN on {res['states']} SNN states): {res['agreement']:.3f}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return _cmd_train(args) if args.command == "train" else _cmd_eval(args)
+    except ValueError as e:
+        print(f"rivc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; continue with `rivc train --resume RUN_DIR`", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

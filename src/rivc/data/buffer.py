@@ -1,0 +1,109 @@
+"""Transitions and the FIFO replay ``D`` of capacity ``U`` (SPEC §5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rivc.io import atomic_write_bytes
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """A batch of ``(s, a, r, s', terminated, truncated, policy_version)``, as numpy arrays.
+
+    ``terminated`` marks a true terminal state (no bootstrap); ``truncated`` a time limit
+    (bootstrap through it).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    policy_version: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.obs)
+        for f in fields(self):
+            if len(getattr(self, f.name)) != n:
+                raise ValueError(f"Transitions.{f.name} has {len(getattr(self, f.name))} rows, "
+                                 f"obs has {n}")
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    @staticmethod
+    def concat(batches: list[Transitions]) -> Transitions:
+        if not batches:
+            raise ValueError("nothing to concatenate")
+        return Transitions(
+            **{f.name: np.concatenate([getattr(b, f.name) for b in batches])
+               for f in fields(Transitions)}
+        )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+_DTYPES = {
+    "actions": np.int64,
+    "rewards": np.float32,
+    "terminated": np.bool_,
+    "truncated": np.bool_,
+    "policy_version": np.int64,
+}
+
+
+class ReplayBuffer:
+    """FIFO of at most ``capacity`` transitions; adding past capacity drops the oldest."""
+
+    def __init__(self, *, capacity: int, obs_shape: tuple[int, ...], obs_dtype=np.float32) -> None:
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+        self.capacity = capacity
+        self.obs_shape = tuple(obs_shape)
+        self.obs_dtype = np.dtype(obs_dtype)
+        self._data: dict[str, np.ndarray] = {
+            "obs": np.empty((0, *self.obs_shape), self.obs_dtype),
+            "next_obs": np.empty((0, *self.obs_shape), self.obs_dtype),
+            **{k: np.empty(0, d) for k, d in _DTYPES.items()},
+        }
+
+    def __len__(self) -> int:
+        return len(self._data["actions"])
+
+    def add(self, batch: Transitions) -> None:
+        if batch.obs.shape[1:] != self.obs_shape:
+            raise ValueError(f"observation shape {batch.obs.shape[1:]} != buffer's {self.obs_shape}")
+        new = batch.arrays()
+        for k, old in self._data.items():
+            self._data[k] = np.concatenate([old, new[k].astype(old.dtype, copy=False)])[
+                -self.capacity :
+            ]
+
+    def tensors(self, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+        """Everything in D, oldest first, as tensors (observations as float32)."""
+        out = {k: torch.as_tensor(v, device=device) for k, v in self._data.items()}
+        out["obs"] = out["obs"].to(torch.float32)
+        out["next_obs"] = out["next_obs"].to(torch.float32)
+        return out
+
+    def save(self, path: Path) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, capacity=np.int64(self.capacity), **self._data)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: Path) -> ReplayBuffer:
+        with np.load(path, allow_pickle=False) as z:
+            buf = cls(capacity=int(z["capacity"]), obs_shape=z["obs"].shape[1:],
+                      obs_dtype=z["obs"].dtype)
+            buf._data = {k: z[k] for k in buf._data}
+        return buf

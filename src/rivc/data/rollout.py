@@ -1,0 +1,77 @@
+"""Episodes with any policy, several environments in lockstep (one batched policy call a step)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from rivc.data.buffer import Transitions
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+"""Maps a batch of observations ``[M, ...]`` to a batch of integer actions ``[M]``."""
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """What an edge sends back for one policy: its transitions and per-episode totals."""
+
+    transitions: Transitions
+    episode_returns: list[float]
+    episode_lengths: list[int]
+    policy_version: int
+
+
+def run_episodes(
+    envs: Sequence[gym.Env],
+    act: ActFn,
+    *,
+    seeds: Sequence[int],
+    policy_version: int = 0,
+) -> Rollout:
+    """Run ``len(seeds)`` episodes (episode j reset with ``seeds[j]``) in waves of ``len(envs)``.
+
+    Every episode runs until ``terminated`` or ``truncated``; the environments' own time limit
+    sets T.
+    """
+    if not envs:
+        raise ValueError("run_episodes needs at least one environment")
+    rows: dict[str, list] = {k: [] for k in
+                             ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")}
+    returns: list[float] = []
+    lengths: list[int] = []
+    for start in range(0, len(seeds), len(envs)):
+        wave = list(seeds[start : start + len(envs)])
+        obs = [envs[j].reset(seed=int(s))[0] for j, s in enumerate(wave)]
+        active = list(range(len(wave)))
+        ret = [0.0] * len(wave)
+        length = [0] * len(wave)
+        while active:
+            batch = np.stack([obs[j] for j in active])
+            actions = act(batch)
+            still = []
+            for a, j in zip(actions, active):
+                nxt, r, term, trunc, _ = envs[j].step(int(a))
+                for k, v in zip(rows, (obs[j], int(a), float(r), nxt, bool(term), bool(trunc))):
+                    rows[k].append(v)
+                ret[j] += float(r)
+                length[j] += 1
+                obs[j] = nxt
+                if not (term or trunc):
+                    still.append(j)
+            active = still
+        returns += ret
+        lengths += length
+    n = len(rows["actions"])
+    transitions = Transitions(
+        obs=np.asarray(rows["obs"]),
+        actions=np.asarray(rows["actions"], dtype=np.int64),
+        rewards=np.asarray(rows["rewards"], dtype=np.float32),
+        next_obs=np.asarray(rows["next_obs"]),
+        terminated=np.asarray(rows["terminated"], dtype=np.bool_),
+        truncated=np.asarray(rows["truncated"], dtype=np.bool_),
+        policy_version=np.full(n, policy_version, dtype=np.int64),
+    )
+    return Rollout(transitions, returns, lengths, policy_version)

@@ -1,0 +1,41 @@
+"""``make_env(env_id, horizon)``: a gymnasium environment capped at T steps (truncation).
+
+Observations reach the network's first layer unquantized (SPEC §2), but the first layer's
+weights are ``Q(W) ∈ [−1, 1]`` and ReLU^q clips at 1, so the input's scale sets how many
+activation levels a state can reach. Tasks listed in :data:`OBS_SCALE` are divided by a fixed
+per-dimension scale at the edge, before anything sees them (the transitions carry the scaled
+values).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+OBS_SCALE: dict[str, tuple[float, ...]] = {
+    # cart position, cart velocity, pole angle, pole angular velocity: the termination bounds
+    # (2.4 m, 12° = 0.2095 rad) and about the largest velocities seen in balanced play.
+    "CartPole-v1": (2.4, 2.0, 0.2095, 2.0),
+}
+
+
+def make_env(env_id: str, *, horizon: int, scale_obs: bool = True) -> gym.Env:
+    """``gym.make(env_id)`` with its time limit set to ``horizon`` steps.
+
+    CartPole-v1 with ``horizon = 100`` is the paper's task: +1 a step, 100 is the best total.
+    With ``scale_obs`` the observation is divided by ``OBS_SCALE[env_id]`` when listed.
+    """
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+    try:
+        env = gym.make(env_id, max_episode_steps=horizon)
+    except gym.error.Error as e:
+        raise ValueError(f"unknown environment {env_id!r}: {e}") from None
+    if scale_obs and env_id in OBS_SCALE:
+        scale = np.asarray(OBS_SCALE[env_id], dtype=np.float32)
+        space = env.observation_space
+        env = gym.wrappers.TransformObservation(
+            env, lambda o: (o / scale).astype(np.float32),
+            gym.spaces.Box(space.low / scale, space.high / scale, dtype=np.float32),
+        )
+    return env

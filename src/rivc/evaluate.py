@@ -1,0 +1,63 @@
+"""``rivc eval``: episodes with a run's saved SNN policy and with the QNN it was converted from."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from rivc.config import TrainConfig
+from rivc.data.rollout import run_episodes
+from rivc.envs import make_env
+from rivc.loop import SoftmaxPolicy, derive_seed
+from rivc.nets import QNet, mlp
+from rivc.run import CONFIG, POLICY, latest_checkpoint
+from rivc.snn import SNN, agreement_rate
+
+
+def load_run(run_dir: Path) -> tuple[TrainConfig, SNN, QNet]:
+    """The config, the saved SNN policy and the QNN (θf of the last checkpoint) of a run."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG).exists():
+        raise ValueError(f"{run_dir} is not a run directory (no {CONFIG})")
+    cfg = TrainConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
+    if not (run_dir / POLICY).exists():
+        raise ValueError(f"{run_dir} has no {POLICY} yet (no iteration completed)")
+    snn = SNN.load(run_dir / POLICY)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise ValueError(f"{run_dir} has no checkpoint yet (no iteration completed)")
+    state = load_file(str(ckpt / "theta_f.safetensors"))
+    dims = [state["layers.0.weight"].shape[1]] + [
+        state[f"layers.{i}.weight"].shape[0] for i in range(len(cfg.hidden) + 1)]
+    qnet = mlp(dims[0], tuple(dims[1:-1]), dims[-1], bits=cfg.bits, sigma=cfg.sigma)
+    qnet.load_state_dict(state)
+    return cfg, snn, qnet
+
+
+def _summary(returns: list[float]) -> dict:
+    r = np.asarray(returns)
+    return {"mean": float(r.mean()), "std": float(r.std()), "returns": [float(x) for x in r]}
+
+
+def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
+             greedy: bool = False) -> dict:
+    """Run ``episodes`` episodes with the SNN and with the QNN policy (same episode seeds)."""
+    cfg, snn, qnet = load_run(run_dir)
+    env = make_env(cfg.env, horizon=cfg.horizon)
+    seeds = np.random.default_rng(seed).integers(0, 2**31 - 1, size=episodes).tolist()
+    out = {}
+    states = None
+    for name, p_fn in (("snn", snn), ("qnn", qnet)):
+        act = SoftmaxPolicy(p_fn, beta=cfg.beta, seed=derive_seed(seed, 1), greedy=greedy)
+        ro = run_episodes([env], act, seeds=seeds)
+        out[name] = _summary(ro.episode_returns)
+        if name == "snn":
+            states = ro.transitions.obs
+    env.close()
+    out["states"] = len(states)
+    out["agreement"] = agreement_rate(qnet, snn, torch.as_tensor(states))
+    return out

@@ -1,0 +1,243 @@
+"""Algorithm 1 of the paper (SPEC §5), with the two sides apart.
+
+The learner (server) and the edge (robot or simulator) meet only through :class:`Collector`:
+a :class:`PolicyArtifact` goes down, a :class:`~rivc.data.rollout.Rollout` of transitions comes
+up. :class:`LocalCollector` is the in-process edge; a networked one can stand in its place
+without the learner knowing.
+
+One iteration i::
+
+    θq = Q(θf);  θs = convert(θq)                    publish θs as policy version i
+    D ← D ∪ E episodes of softmax(β·P_s) by the edge  (FIFO of capacity U)
+    θ⁻ = θf;  y = CVI targets for all of D            once: θ⁻ is fixed for the iteration
+    C epochs: shuffle D, minibatches of B, loss ½(y − P(s,a; Q_noisy(θf)))², Adam step on θf
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from rivc.algos.cvi import cvi_targets, softmax_policy, td_loss
+from rivc.config import TrainConfig
+from rivc.data.buffer import ReplayBuffer
+from rivc.data.rollout import Rollout, run_episodes
+from rivc.envs import make_env
+from rivc.nets import QNet, mlp
+from rivc.snn import SNN, agreement_rate, convert
+
+# ---------------------------------------------------------------------------------- seeding
+
+
+def derive_seed(seed: int, *stream: int) -> int:
+    """A 63-bit seed for one stream (iteration, purpose) of run ``seed``; the one seeding rule."""
+    return int(np.random.SeedSequence([seed, *stream]).generate_state(2, np.uint64)[0] >> 1)
+
+
+STREAM_EPISODES, STREAM_UPDATE = 1, 2
+
+
+# ------------------------------------------------------------------------------ the seam
+
+
+@dataclass(frozen=True)
+class PolicyArtifact:
+    """A policy as the edge receives it: SNN data, its version, and how to sample from it."""
+
+    version: int
+    snn: SNN
+    beta: float
+    seed: int
+    """Seeds this version's episodes (environment resets and action sampling)."""
+
+
+class Collector(Protocol):
+    """The edge side as the learner sees it."""
+
+    def collect(self, policy: PolicyArtifact, *, n_episodes: int) -> Rollout: ...
+
+    def close(self) -> None: ...
+
+
+class SoftmaxPolicy:
+    """Action sampling ``a ~ softmax(β·P(s, ·))`` (paper Eq. 9; no ε-greedy), or argmax when
+    ``greedy``. ``p_fn`` maps observations ``[M, ...]`` to ``P`` ``[M, A]``: an SNN, a QNN."""
+
+    def __init__(self, p_fn: Callable[[torch.Tensor], torch.Tensor], *, beta: float, seed: int,
+                 greedy: bool = False) -> None:
+        self.p_fn = p_fn
+        self.beta = beta
+        self.greedy = greedy
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        p = self.p_fn(torch.as_tensor(obs, dtype=torch.float32))
+        if self.greedy:
+            return p.argmax(-1).numpy()
+        pi = softmax_policy(p.double(), self.beta)
+        return torch.multinomial(pi, 1, generator=self.generator).squeeze(-1).numpy()
+
+
+class LocalCollector:
+    """An in-process edge: ``n_envs`` copies of the task run in lockstep with the SNN policy."""
+
+    def __init__(self, *, env_id: str, horizon: int, n_envs: int) -> None:
+        self.envs = [make_env(env_id, horizon=horizon) for _ in range(n_envs)]
+
+    def collect(self, policy: PolicyArtifact, *, n_episodes: int) -> Rollout:
+        rng = np.random.default_rng(policy.seed)
+        seeds = rng.integers(0, 2**31 - 1, size=n_episodes).tolist()
+        act = SoftmaxPolicy(policy.snn, beta=policy.beta, seed=int(rng.integers(2**62)))
+        return run_episodes(self.envs, act, seeds=seeds, policy_version=policy.version)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+# ------------------------------------------------------------------------------ learner
+
+
+@torch.no_grad()
+def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
+                    chunk: int = 8192) -> torch.Tensor:
+    """CVI targets ``y`` for all of D with θ⁻ = the current θf (no noise), SPEC §3."""
+    ys = []
+    for s in range(0, len(data["actions"]), chunk):
+        sl = slice(s, s + chunk)
+        ys.append(cvi_targets(
+            p_next=qnet(data["next_obs"][sl]), p_now=qnet(data["obs"][sl]),
+            actions=data["actions"][sl], rewards=data["rewards"][sl],
+            terminated=data["terminated"][sl], alpha=cfg.alpha, beta=cfg.beta, gamma=cfg.gamma,
+        ))
+    return torch.cat(ys)
+
+
+def n_minibatches(n: int, batch_size: int) -> int:
+    """``round(|D| / B)`` minibatches an epoch, at least one (Algorithm 1)."""
+    return max(1, round(n / batch_size))
+
+
+def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
+                actions: torch.Tensor, y: torch.Tensor, *, epochs: int, batch_size: int,
+                seed: int) -> tuple[float, int]:
+    """C epochs of minibatch regression of ``P(s, a; Q_noisy(θf))`` on fixed ``y``.
+
+    ``seed`` drives the shuffles and the weight noise. Returns the mean loss over every step
+    and the number of gradient steps.
+    """
+    n = len(y)
+    device = obs.device
+    rng = np.random.default_rng(seed)
+    if device.type == "cpu":
+        noise_gen = rng  # numpy's generator is ~3x faster than torch's on the CPU
+    else:
+        noise_gen = torch.Generator(device=device).manual_seed(seed)
+    total, steps = torch.zeros((), device=device), 0
+    for _ in range(epochs):
+        perm = torch.as_tensor(rng.permutation(n), device=device)
+        for k in range(n_minibatches(n, batch_size)):
+            idx = perm[k * batch_size : (k + 1) * batch_size]
+            p = qnet(obs[idx], noise=True, generator=noise_gen)
+            loss = td_loss(y[idx], p.gather(1, actions[idx, None]).squeeze(1))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.detach()
+            steps += 1
+    return float(total) / max(steps, 1), steps
+
+
+class Learner:
+    """The server side: θf, its optimizer, the replay D, conversion and the update."""
+
+    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int) -> None:
+        self.cfg = cfg
+        torch.manual_seed(derive_seed(cfg.seed, 0))
+        if len(obs_shape) != 1:
+            raise ValueError(f"the MLP needs flat observations, got shape {obs_shape}")
+        self.qnet = mlp(obs_shape[0], cfg.hidden, n_actions, bits=cfg.bits, sigma=cfg.sigma)
+        self.qnet.to(cfg.device)
+        self.opt = torch.optim.Adam(self.qnet.parameters(), lr=cfg.lr, fused=True)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape)
+
+    def policy(self, version: int) -> PolicyArtifact:
+        """θs = convert(Q(θf)) as policy ``version``."""
+        snn = convert(_cpu_copy(self.qnet), profile=self.cfg.profile, neuron=self.cfg.neuron,
+                      timesteps=self.cfg.timesteps)
+        return PolicyArtifact(version=version, snn=snn, beta=self.cfg.beta,
+                              seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+
+    def agreement(self, snn: SNN, states: np.ndarray) -> float:
+        return agreement_rate(_cpu_copy(self.qnet), snn, torch.as_tensor(states))
+
+    def update(self, iteration: int) -> tuple[float, int]:
+        """θ⁻ = θf, targets once, then C epochs (SPEC §5 step 3)."""
+        data = self.buffer.tensors(self.cfg.device)
+        y = compute_targets(self.qnet, data, self.cfg)
+        return fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
+                           epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
+                           seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE))
+
+
+def _cpu_copy(qnet: QNet) -> QNet:
+    if next(qnet.parameters()).device.type == "cpu":
+        return qnet
+    import copy
+
+    return copy.deepcopy(qnet).cpu()
+
+
+# ------------------------------------------------------------------------------ iteration
+
+
+def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dict:
+    """One pass of Algorithm 1; returns the iteration's metrics row (SPEC §5 log)."""
+    cfg = learner.cfg
+    t0 = time.perf_counter()
+    artifact = learner.policy(iteration)
+    t1 = time.perf_counter()
+    rollout = collector.collect(artifact, n_episodes=cfg.episodes)
+    t2 = time.perf_counter()
+    learner.buffer.add(rollout.transitions)
+    agreement = learner.agreement(artifact.snn, rollout.transitions.obs)
+    t3 = time.perf_counter()
+    loss, steps = learner.update(iteration)
+    t4 = time.perf_counter()
+    returns = np.asarray(rollout.episode_returns, dtype=np.float64)
+    return {
+        "iteration": iteration,
+        "policy_version": artifact.version,
+        "reward_mean": float(returns.mean()),
+        "reward_std": float(returns.std()),
+        "episodes": len(returns),
+        "samples": len(rollout.transitions),
+        "buffer_size": len(learner.buffer),
+        "agreement": agreement,
+        "loss": loss,
+        "grad_steps": steps,
+        "convert_s": t1 - t0,
+        "collect_s": t2 - t1,
+        "agreement_s": t3 - t2,
+        "update_s": t4 - t3,
+        "grad_steps_per_s": steps / max(t4 - t3, 1e-9),
+    }
+
+
+def format_row(row: dict, total: int) -> str:
+    return (
+        f"iter {row['iteration'] + 1:>3}/{total}  "
+        f"reward {row['reward_mean']:6.1f} ± {row['reward_std']:5.1f}  "
+        f"agree {row['agreement']:.3f}  loss {row['loss']:8.4f}  "
+        f"collect {row['collect_s']:5.2f}s  convert {row['convert_s']:5.3f}s  "
+        f"update {row['update_s']:5.2f}s ({row['grad_steps_per_s']:.0f} steps/s)"
+    )
+
+
+ProgressFn = Callable[[str], None]

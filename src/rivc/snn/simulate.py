@@ -1,0 +1,124 @@
+"""Batched integrate-and-fire simulation of an :class:`~rivc.snn.core.SNN` (SPEC §4, Eq. 16–17).
+
+Hidden layer l, ``timesteps`` steps per action::
+
+    v_l(t) = v_l(t−1) + I_l(t)        I_1(t) = c = (W_1/n_1)·x,   I_l(t) = σ·W_l·s_{l−1}(t)
+    paper:      s_l(t) = [v_l(t) > ϑ_l],  then v_l ← 0;           v_l(0) = 0
+    rate-exact: s_l(t) = [v_l(t) ≥ ϑ_l],  then v_l ← v_l − ϑ_l;   v_l(0) = ϑ_l/2
+
+How it is computed, and why it is exact:
+
+- Layer 1 sees a constant current, so its spike train has a closed form, evaluated in float64
+  from the float32 current (``t·c`` is exact there): rate-exact ``N(t) = clip(⌊t·c + ½⌋, 0, t)``
+  spikes by step t; paper: one spike every ``m`` steps, ``m = min{j ≥ 1 : j·c > 1}``.
+  Hence, with ``timesteps = 2^k − 1``, rate-exact layer-1 counts equal the QNN's
+  ``round((2^k − 1)·clip(c, 0, 1))`` (up to round-half-to-even at exact half-way currents).
+- Layers l ≥ 2 are simulated in the grid's integer units (weights ``n_l·Q``, threshold ``n_l``),
+  in float32 where every value is an integer (or half-integer) below 2^22 and float64 otherwise,
+  so ``>`` and ``≥`` at ties are decided exactly, as on a chip.
+- Time is folded into the batch: each layer's input currents for all timesteps come from one
+  matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
+  vectorized over every neuron and observation.
+- The output layer is linear in the spikes, so it is applied once to the spike counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rivc.snn.core import SNN, SNNLayer
+
+_EXACT_F32 = 2**22
+"""Half-integers up to this magnitude are exact in float32 (24-bit significand)."""
+
+
+@dataclass(frozen=True)
+class SimResult:
+    p: Tensor
+    """Decoded ``P_s`` ``[N, A]`` in the QNN's units (float32)."""
+    counts: list[Tensor]
+    """Spike counts of each hidden layer, ``[N, ...]`` (float32 integers)."""
+
+
+def _apply(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
+    if layer.kind == "conv":
+        return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
+    if x.dim() > 2:
+        x = x.flatten(1)
+    return F.linear(x, weight)
+
+
+def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str) -> Tensor:
+    """``N(t)``, spikes fired by step t = 1..T for a constant current ``c`` and ``ϑ = 1``.
+
+    Returns ``[T, *c.shape]`` (float32 integers). See the module docstring for the formulas.
+    """
+    c64 = c.to(torch.float64)
+    t = torch.arange(1, timesteps + 1, dtype=torch.float64).view(-1, *([1] * c.dim()))
+    if neuron == "rate-exact":
+        n = torch.floor(t * c64 + 0.5).clamp_min(0.0)
+        return torch.minimum(n, t).to(torch.float32)
+    # paper: v counts up by c from 0; fires at the first j with j·c > 1, then resets to 0.
+    pos = c64 > 0
+    safe = torch.where(pos, c64, torch.ones_like(c64))
+    m = torch.floor(1.0 / safe) + 1.0
+    m = torch.where((m - 1.0) * safe > 1.0, m - 1.0, m)  # mend 1/c rounding, products exact
+    m = torch.where(m * safe > 1.0, m, m + 1.0)
+    m = torch.where(pos, m.clamp(min=1.0), torch.full_like(m, timesteps + 1.0))
+    return torch.floor(t / m).to(torch.float32)
+
+
+def if_layer(current: Tensor, threshold: float, neuron: str) -> Tensor:
+    """Spike trains ``[T, ...]`` of IF neurons driven by ``current[t]`` (Eq. 16–17)."""
+    spikes = torch.empty_like(current)
+    if neuron == "rate-exact":
+        v = torch.full_like(current[0], threshold / 2)
+        for t in range(current.shape[0]):
+            v += current[t]
+            s = v >= threshold
+            v -= s * threshold
+            spikes[t] = s
+    else:
+        v = torch.zeros_like(current[0])
+        for t in range(current.shape[0]):
+            v += current[t]
+            s = v > threshold
+            v.masked_fill_(s, 0.0)
+            spikes[t] = s
+    return spikes
+
+
+def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
+    exact_units = layer.grid > 1 and float(snn.sigma).is_integer()
+    bound = snn.sigma * layer.fan_in * float(layer.weight.abs().max()) * snn.timesteps
+    if not exact_units or bound + layer.grid < _EXACT_F32:
+        return torch.float32
+    return torch.float64
+
+
+def simulate(snn: SNN, obs: Tensor) -> SimResult:
+    """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    T = snn.timesteps
+    first = snn.layers[0]
+    c = _apply(first, x, first.weight / first.grid)
+    cum = first_layer_cumulative(c, T, snn.neuron)
+    spikes = torch.diff(cum, dim=0, prepend=torch.zeros_like(cum[:1]))
+    counts = [cum[-1]]
+    batch = x.shape[0]
+    for layer in snn.layers[1:-1]:
+        dtype = _hidden_dtype(snn, layer)
+        w = (snn.sigma * layer.weight).to(dtype)
+        flat = spikes.to(dtype).reshape(T * batch, *spikes.shape[2:])
+        current = _apply(layer, flat, w)
+        current = current.reshape(T, batch, *current.shape[1:])
+        spikes = if_layer(current, float(layer.grid), snn.neuron).to(torch.float32)
+        counts.append(spikes.sum(0))
+    out = snn.layers[-1]
+    total = _apply(out, counts[-1].to(torch.float64), out.weight.to(torch.float64))
+    p = (snn.sigma / out.grid) * total / T
+    return SimResult(p=p.to(torch.float32), counts=counts)
