@@ -116,7 +116,7 @@ class SNN:
         return simulate(self, obs).counts
 
     # -- serialization -------------------------------------------------------------------
-    def to_bytes(self) -> bytes:
+    def _parts(self) -> tuple[dict[str, Tensor], dict]:
         tensors = {}
         specs = []
         for i, layer in enumerate(self.layers):
@@ -136,7 +136,12 @@ class SNN:
             "profile": self.profile,
             "meta": self.meta,
         }
-        metadata = {"format": FORMAT, "format_version": FORMAT_VERSION, "snn": json.dumps(spec)}
+        return tensors, spec
+
+    def to_bytes(self) -> bytes:
+        tensors, spec = self._parts()
+        metadata = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                    "snn": json.dumps(spec, sort_keys=True)}
         return st_save(tensors, metadata=metadata)
 
     @classmethod
@@ -180,8 +185,15 @@ class SNN:
         return cls.from_bytes(Path(path).read_bytes())
 
     def content_hash(self) -> str:
-        """SHA-256 of :meth:`to_bytes`, the identity of a policy artifact."""
-        return hashlib.sha256(self.to_bytes()).hexdigest()
+        """SHA-256 of the canonical content (sorted JSON of the spec, then each weight's dtype,
+        shape and bytes in layer order): the identity of a policy artifact. Independent of the
+        order safetensors writes its header in."""
+        tensors, spec = self._parts()
+        h = hashlib.sha256(json.dumps(spec, sort_keys=True).encode())
+        for name, t in tensors.items():
+            h.update(f"{name}:{t.dtype}:{list(t.shape)}".encode())
+            h.update(t.numpy().tobytes())
+        return h.hexdigest()
 
 
 def read_safetensors_metadata(data: bytes) -> dict[str, str]:

@@ -1,0 +1,21 @@
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+def run_rivc(*args, timeout=300, check=True):
+    """Run the installed ``rivc`` command (as ``python -m rivc.cli``) in a subprocess."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.run([sys.executable, "-m", "rivc.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"rivc {' '.join(map(str, args))} exited {proc.returncode}:\n"
+                             f"{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture
+def rivc():
+    return run_rivc

@@ -1,0 +1,124 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from rivc.config import preset
+from rivc.data.buffer import ReplayBuffer
+from rivc.run import latest_checkpoint, read_metrics, resume, train
+from rivc.snn import SNN
+
+METRIC_KEYS = {"iteration", "reward_mean", "reward_std", "agreement", "loss", "collect_s",
+               "convert_s", "update_s", "grad_steps", "samples"}
+
+
+def test_train_writes_every_output_file(rivc, tmp_path):
+    out = tmp_path / "run"
+    proc = rivc("train", "--preset", "tiny", "--seed", "3", "--out", out)
+    assert "iter   1/2" in proc.stdout and "iter   2/2" in proc.stdout
+    assert "agree" in proc.stdout and "steps/s" in proc.stdout
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["preset"] == "tiny" and cfg["seed"] == 3 and cfg["bits"] == 4
+    rows = read_metrics(out)
+    assert [r["iteration"] for r in rows] == [0, 1]
+    for r in rows:
+        assert METRIC_KEYS <= set(r)
+        assert 0 <= r["agreement"] <= 1 and r["samples"] > 0
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    snn = SNN.load(out / "snn_policy.safetensors")
+    assert snn.neuron == "rate-exact" and snn.timesteps == 15
+    ckpt = latest_checkpoint(out)
+    assert ckpt.name == "iter_0001"
+    theta = load_file(str(ckpt / "theta_f.safetensors"))
+    assert [tuple(v.shape) for v in theta.values()] == [(32, 4), (32, 32), (2, 32)]
+    assert (ckpt / "optimizer.safetensors").exists()
+    assert len(ReplayBuffer.load(ckpt / "buffer.npz")) == sum(r["samples"] for r in rows)
+
+    ev = rivc("eval", out, "--episodes", "3", "--json")
+    res = json.loads(ev.stdout)
+    assert len(res["snn"]["returns"]) == 3 and len(res["qnn"]["returns"]) == 3
+    assert 0 <= res["agreement"] <= 1
+    text = rivc("eval", out, "--episodes", "2").stdout
+    assert "SNN policy: reward" in text and "agreement" in text
+
+
+def test_cli_options_reach_the_config(rivc, tmp_path):
+    out = tmp_path / "r"
+    rivc("train", "--preset", "tiny", "--iterations", "1", "--bits", "2", "--neuron", "paper",
+         "--hidden", "8", "8", "--out", out, "--quiet")
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["bits"], cfg["neuron"], cfg["hidden"], cfg["iterations"]) == (2, "paper",
+                                                                             [8, 8], 1)
+    snn = SNN.load(out / "snn_policy.safetensors")
+    assert snn.neuron == "paper" and snn.timesteps == 3
+
+
+def test_resume_continues_from_the_last_iteration(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "1", "--out", out)
+    proc = rivc("train", "--resume", out, "--iterations", "3")
+    assert "resuming" in proc.stdout and "iter   2/3" in proc.stdout
+    assert "iter   1/3" not in proc.stdout
+    assert [r["iteration"] for r in read_metrics(out)] == [0, 1, 2]
+    assert latest_checkpoint(out).name == "iter_0002"
+
+
+def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    cfg = preset("tiny", iterations=3)
+    a = train(cfg, tmp_path / "a", progress=lambda s: None)
+    train(cfg.replace(iterations=2), tmp_path / "b", progress=lambda s: None)
+    # Simulate a crash after iteration 1 was logged but before its checkpoint was complete.
+    b = tmp_path / "b"
+    with open(b / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({**read_metrics(b)[-1], "iteration": 2}) + "\n")
+    resume(b, iterations=3, progress=lambda s: None)
+    wa = load_file(str(latest_checkpoint(a) / "theta_f.safetensors"))
+    wb = load_file(str(latest_checkpoint(b) / "theta_f.safetensors"))
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    ra, rb = read_metrics(a), read_metrics(b)
+    assert [r["reward_mean"] for r in ra] == [r["reward_mean"] for r in rb]
+    assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
+    ba = ReplayBuffer.load(latest_checkpoint(a) / "buffer.npz").tensors()
+    bb = ReplayBuffer.load(latest_checkpoint(b) / "buffer.npz").tensors()
+    assert np.array_equal(ba["obs"].numpy(), bb["obs"].numpy())
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--bits", "0"], "bits must be an integer in 1..32 (32 = float), got 0"),
+    (["--bits", "40"], "got 40"),
+    (["--sigma", "0"], "sigma must be a finite number > 0, got 0.0"),
+    (["--alpha", "1.5"], "alpha must be in [0, 1], got 1.5"),
+    (["--beta", "-1"], "beta must be a finite number > 0, got -1.0"),
+    (["--preset", "huge"], "unknown preset 'huge'"),
+    (["--neuron", "lif"], "neuron must be one of ('paper', 'rate-exact'), got 'lif'"),
+])
+def test_bad_values_exit_nonzero_naming_the_value(rivc, tmp_path, args, needle):
+    proc = rivc("train", *args, "--out", tmp_path / "x", check=False)
+    assert proc.returncode != 0
+    assert needle in proc.stderr
+    assert not (tmp_path / "x" / "config.json").exists()
+
+
+def test_unwritable_output_directory(rivc, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    proc = rivc("train", "--preset", "tiny", "--out", blocker / "run", check=False)
+    assert proc.returncode != 0
+    assert "is not writable" in proc.stderr and str(blocker / "run") in proc.stderr
+
+
+def test_existing_run_is_not_overwritten(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "1", "--out", out, "--quiet")
+    before = (out / "metrics.jsonl").read_text()
+    proc = rivc("train", "--preset", "tiny", "--out", out, check=False)
+    assert proc.returncode != 0 and "already holds a run" in proc.stderr
+    assert (out / "metrics.jsonl").read_text() == before
+
+
+def test_eval_of_a_folder_without_a_run(rivc, tmp_path):
+    proc = rivc("eval", tmp_path, check=False)
+    assert proc.returncode != 0 and "not a run directory" in proc.stderr

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+
+from rivc.config import PRESETS, TrainConfig, preset
+from rivc.data.buffer import ReplayBuffer, Transitions
+
+
+def batch(start, n):
+    idx = np.arange(start, start + n)
+    return Transitions(
+        obs=idx[:, None].astype(np.float32), actions=idx % 2, rewards=np.ones(n, np.float32),
+        next_obs=idx[:, None].astype(np.float32) + 1, terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool), policy_version=np.zeros(n, np.int64))
+
+
+def test_fifo_drops_the_oldest(tmp_path):
+    buf = ReplayBuffer(capacity=5, obs_shape=(1,))
+    buf.add(batch(0, 3))
+    buf.add(batch(3, 4))
+    assert len(buf) == 5
+    assert buf.tensors()["obs"].flatten().tolist() == [2, 3, 4, 5, 6]
+    buf.save(tmp_path / "b.npz")
+    back = ReplayBuffer.load(tmp_path / "b.npz")
+    assert back.capacity == 5
+    for k, v in buf.tensors().items():
+        assert v.tolist() == back.tensors()[k].tolist()
+
+
+def test_shape_mismatch():
+    buf = ReplayBuffer(capacity=5, obs_shape=(2,))
+    with pytest.raises(ValueError, match="observation shape"):
+        buf.add(batch(0, 3))
+
+
+def test_presets():
+    p = preset("paper")
+    assert (p.batch_size, p.epochs, p.iterations, p.episodes, p.horizon) == (32, 1000, 50, 10, 100)
+    assert (p.sigma, p.alpha, p.beta, p.gamma) == (1.0, 0.99, 1.0, 0.97)
+    assert p.capacity == 5 * 10 * 100
+    assert set(PRESETS) >= {"paper", "cartpole-quick"}
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({"bits": 0}, "bits must be an integer in 1..32 .*got 0"),
+    ({"bits": 64}, "bits must be an integer in 1..32 .*got 64"),
+    ({"sigma": 0.0}, "sigma must be a finite number > 0, got 0.0"),
+    ({"sigma": -1.0}, "sigma must be a finite number > 0, got -1.0"),
+    ({"alpha": 1.2}, r"alpha must be in \[0, 1\], got 1.2"),
+    ({"alpha": -0.1}, r"alpha must be in \[0, 1\], got -0.1"),
+    ({"beta": 0.0}, "beta must be a finite number > 0, got 0.0"),
+    ({"gamma": 2.0}, r"gamma must be in \[0, 1\], got 2.0"),
+    ({"neuron": "lif"}, "neuron must be one of .*got 'lif'"),
+    ({"profile": "loihi"}, "profile must be one of .*got 'loihi'"),
+    ({"epochs": 0}, "epochs must be a positive integer, got 0"),
+    ({"hidden": ()}, "hidden must be one or more"),
+    ({"method": "ppo"}, "method must be one of .*got 'ppo'"),
+])
+def test_bad_values_are_named(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        preset("cartpole-quick", **kw)
+
+
+def test_unknown_preset():
+    with pytest.raises(ValueError, match="unknown preset 'fast'"):
+        preset("fast")
+
+
+def test_dict_round_trip():
+    c = preset("cartpole-quick", seed=3)
+    assert TrainConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="unknown config keys"):
+        TrainConfig.from_dict({**c.to_dict(), "colour": 1})

@@ -1,0 +1,159 @@
+import pytest
+import torch
+
+from rivc.nets import mlp
+from rivc.quant import activation_levels, relu_q
+from rivc.snn import SNN, SNNLayer, agreement_rate, convert
+from rivc.snn.simulate import first_layer_cumulative, if_layer
+
+
+@pytest.mark.parametrize("bits", [1, 2, 3, 4, 5, 8])
+def test_rate_exact_counts_equal_qnn_levels_single_hidden_layer(bits):
+    torch.manual_seed(bits)
+    net = mlp(6, (64,), 3, bits=bits)
+    x = torch.rand(512, 6) * 2 - 0.5
+    snn = convert(net, neuron="rate-exact")
+    assert snn.timesteps == 2 ** min(bits, 8) - 1
+    (counts,) = snn.spike_counts(x)
+    levels = activation_levels(net.pre_activations(x)[0], bits)
+    torch.testing.assert_close(counts, levels, rtol=0, atol=0)
+    # ... and then the decoded output is the QNN's P (same numbers, float32 rounding aside).
+    torch.testing.assert_close(snn(x), net(x).detach(), rtol=0, atol=1e-4)
+
+
+def test_rate_exact_at_exact_level_currents():
+    # currents that are exact multiples of 1/n land on whole levels: count = n·c exactly
+    n = 15
+    c = torch.arange(0, n + 1, dtype=torch.float32) / n
+    cum = first_layer_cumulative(c, n, "rate-exact")
+    torch.testing.assert_close(cum[-1], torch.round(c * n), rtol=0, atol=0)
+
+
+def test_paper_neuron_on_hand_made_constant_currents():
+    # v > 1 strict, reset to 0: fires every m steps with m = min{j : j·c > 1}
+    c = torch.tensor([0.5, 1.0, 0.25, 0.0, -0.3, 1.5, 0.34])
+    cum = first_layer_cumulative(c, 15, "paper")
+    # m = 3 -> 5; m = 2 (1·1 is not > 1) -> 7; m = 5 (4·¼ is not > 1) -> 3; never; never; m = 1 -> 15; m = 3 -> 5
+    assert cum[-1].tolist() == [5, 7, 3, 0, 0, 15, 5]
+    # spike times of c = 0.5: steps 3, 6, 9, 12, 15
+    steps = torch.nonzero(torch.diff(cum[:, 0], prepend=torch.zeros(1))).flatten() + 1
+    assert steps.tolist() == [3, 6, 9, 12, 15]
+
+
+def test_if_layer_exact_ties_in_integer_units():
+    current = torch.tensor([[3.0], [3.0], [3.0], [2.0], [1.0]])
+    # paper: v = 3 (not > 3), 6 -> fire, reset 0; 3 (no); 5 -> fire, 0; 1
+    assert if_layer(current, 3.0, "paper").flatten().tolist() == [0, 1, 0, 1, 0]
+    # rate-exact: v0 = 1.5: 4.5 f 1.5; 4.5 f 1.5; 4.5 f 1.5; 3.5 f 0.5; 1.5 no
+    assert if_layer(current, 3.0, "rate-exact").flatten().tolist() == [1, 1, 1, 1, 0]
+
+
+def test_second_layer_ties_are_exact():
+    # Layer 2 weights in grid units: its membrane lands exactly on ϑ = n = 3 after one step.
+    # Float sums of 1/3 would not: 1/3 + 1/3 + 1/3 != 1 is a rounding question in QNN units.
+    l1 = SNNLayer("linear", torch.tensor([[3.0], [3.0], [3.0]]), 3)  # c = x for 3 neurons
+    l2 = SNNLayer("linear", torch.tensor([[1.0, 1.0, 1.0]]), 3)
+    out = SNNLayer("linear", torch.tensor([[3.0]]), 3)
+    snn = SNN(layers=(l1, l2, out), sigma=1.0, neuron="paper", timesteps=3)
+    # x = 1: paper layer 1 fires at steps 2 (v=2>1) -> spikes [0, 1, 0]; layer 2 gets
+    # current 3 at step 2: v = 3, not > 3 -> no spike.
+    counts = snn.spike_counts(torch.tensor([[1.0]]))
+    assert counts[0].tolist() == [[1.0, 1.0, 1.0]]
+    assert counts[1].tolist() == [[0.0]]
+    snn2 = SNN(layers=(l1, l2, out), sigma=1.0, neuron="rate-exact", timesteps=3)
+    # rate-exact layer 1 (c = 1) fires every step; layer 2: v0 = 1.5, +3 each step -> 3 spikes
+    assert snn2.spike_counts(torch.tensor([[1.0]]))[1].tolist() == [[3.0]]
+
+
+def test_batched_equals_one_at_a_time():
+    torch.manual_seed(0)
+    net = mlp(4, (32, 32), 2, bits=4)
+    snn = convert(net, neuron="paper")
+    x = torch.randn(16, 4)
+    one = torch.cat([snn(x[i : i + 1]) for i in range(16)])
+    torch.testing.assert_close(snn(x), one, rtol=0, atol=0)
+
+
+def _train_small(bits=4, steps=300):
+    torch.manual_seed(0)
+    net = mlp(2, (64, 64), 2, bits=bits)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    x = torch.rand(2048, 2) * 2 - 1
+    # a value function with a clear action gap: action 1 is better where x0 + x1 > 0
+    target = torch.stack([torch.zeros(2048), 3 * (x[:, 0] + x[:, 1])], 1)
+    for i in range(steps):
+        idx = torch.randint(0, 2048, (64,), generator=torch.Generator().manual_seed(i))
+        loss = (net(x[idx], noise=True) - target[idx]).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return net, x
+
+
+@pytest.mark.parametrize("neuron", ["rate-exact", "paper"])
+def test_conversion_keeps_argmax_of_a_trained_net(neuron):
+    net, x = _train_small()
+    qnn_correct = (net(x).argmax(-1) == (x.sum(1) > 0).long()).float().mean()
+    assert qnn_correct > 0.9
+    rate = agreement_rate(net, convert(net, neuron=neuron), x)
+    assert rate > (0.9 if neuron == "rate-exact" else 0.6)
+
+
+def test_round_trip_bytes_and_file(tmp_path):
+    torch.manual_seed(0)
+    snn = convert(mlp(4, (16, 16), 2, bits=4))
+    x = torch.randn(8, 4)
+    back = SNN.from_bytes(snn.to_bytes())
+    assert torch.equal(back(x), snn(x))
+    assert back.content_hash() == snn.content_hash()
+    path = snn.save(tmp_path / "p.safetensors")
+    assert torch.equal(SNN.load(path)(x), snn(x))
+    assert all(layer.weight.dtype == torch.float32 for layer in back.layers)
+
+
+def test_bad_bytes_are_rejected():
+    snn = convert(mlp(4, (8,), 2, bits=4))
+    data = snn.to_bytes()
+    with pytest.raises(ValueError, match="truncated"):
+        SNN.from_bytes(data[:5])
+    with pytest.raises(ValueError, match="truncated"):
+        SNN.from_bytes(data[:40])
+
+
+def test_akd1000_profile_requantizes_to_the_chip():
+    torch.manual_seed(0)
+    net = mlp(4, (32, 32), 2, bits=8)
+    snn = convert(net, profile="akd1000")
+    assert [layer.grid for layer in snn.layers] == [255, 15, 15]
+    assert snn.timesteps == 15
+    assert convert(net).timesteps == 255
+    with pytest.raises(ValueError, match="unknown chip profile 'loihi'"):
+        convert(net, profile="loihi")
+
+
+def test_sigma_scales_hidden_layers():
+    torch.manual_seed(0)
+    net = mlp(3, (16,), 2, bits=4, sigma=2.0)
+    x = torch.rand(64, 3)
+    snn = convert(net)
+    torch.testing.assert_close(snn(x), net(x).detach(), rtol=0, atol=1e-4)
+    assert relu_q(torch.tensor([0.5]), 4, 2.0).item() == pytest.approx(2 * 8 / 15)
+
+
+def test_float_bits_convert():
+    torch.manual_seed(0)
+    net = mlp(4, (32, 32), 2, bits=32)
+    snn = convert(net, timesteps=64)
+    assert snn.layers[0].grid == 1 and snn.timesteps == 64
+    assert agreement_rate(net, snn, torch.randn(256, 4)) > 0.7
+
+
+def test_bad_arguments():
+    net = mlp(4, (8,), 2, bits=4)
+    with pytest.raises(ValueError, match="neuron must be one of"):
+        convert(net, neuron="lif")
+    with pytest.raises(ValueError, match="timesteps must be a positive integer"):
+        convert(net, timesteps=0)
+    relu_net = mlp(4, (8,), 2, bits=32, activation="relu")
+    with pytest.raises(ValueError, match="normalization"):
+        convert(relu_net)
