@@ -56,7 +56,9 @@ class TrainConfig:
     @property
     def capacity(self) -> int:
         """U, with the paper's default ``5·E·T``."""
-        return self.buffer_size if self.buffer_size is not None else 5 * self.episodes * self.horizon
+        if self.buffer_size is not None:
+            return self.buffer_size
+        return 5 * self.episodes * self.horizon
 
     @property
     def lockstep_envs(self) -> int:

@@ -79,7 +79,10 @@ def mlp(
     sigma: float = 1.0,
     activation: str = "relu_q",
 ) -> QNet:
-    """The bias-free quantized MLP ``in_dim → hidden... → n_actions`` (CartPole: 4 → 256 → 256 → 2)."""
+    """The bias-free quantized MLP ``in_dim → hidden... → n_actions``.
+
+    CartPole in the paper: 4 → 256 → 256 → 2.
+    """
     dims = [in_dim, *hidden, n_actions]
     layers = [
         QLinear(in_features=i, out_features=o, bits=bits) for i, o in zip(dims[:-1], dims[1:])

@@ -43,7 +43,8 @@ def prepare_run_dir(path: Path) -> Path:
     """Create ``path`` for a new run; refuse a folder that already holds a run or is unwritable."""
     path = Path(path)
     if (path / CONFIG).exists():
-        raise ValueError(f"{path} already holds a run; continue it with `rivc train --resume {path}`")
+        raise ValueError(
+            f"{path} already holds a run; continue it with `rivc train --resume {path}`")
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"

@@ -33,7 +33,8 @@ def test_paper_neuron_on_hand_made_constant_currents():
     # v > 1 strict, reset to 0: fires every m steps with m = min{j : j·c > 1}
     c = torch.tensor([0.5, 1.0, 0.25, 0.0, -0.3, 1.5, 0.34])
     cum = first_layer_cumulative(c, 15, "paper")
-    # m = 3 -> 5; m = 2 (1·1 is not > 1) -> 7; m = 5 (4·¼ is not > 1) -> 3; never; never; m = 1 -> 15; m = 3 -> 5
+    # m = 3 -> 5; m = 2 (1·1 is not > 1) -> 7; m = 5 (4·¼ is not > 1) -> 3;
+    # never; never; m = 1 -> 15; m = 3 -> 5
     assert cum[-1].tolist() == [5, 7, 3, 0, 0, 15, 5]
     # spike times of c = 0.5: steps 3, 6, 9, 12, 15
     steps = torch.nonzero(torch.diff(cum[:, 0], prepend=torch.zeros(1))).flatten() + 1

@@ -55,7 +55,10 @@ def cvi_targets(
 
 
 def dqn_targets(*, p_next: Tensor, rewards: Tensor, terminated: Tensor, gamma: float) -> Tensor:
-    """Q-learning target ``y = r + γ·(1 − terminated)·max_a' Q(s', a')`` (the α = 0, β → ∞ limit)."""
+    """Q-learning target ``y = r + γ·(1 − terminated)·max_a' Q(s', a')``.
+
+    The α = 0, β → ∞ limit of :func:`cvi_targets` (DQN, the DRL2SNN baseline).
+    """
     not_done = 1.0 - terminated.to(p_next.dtype)
     return rewards.to(p_next.dtype) + gamma * not_done * p_next.max(dim=-1).values
 

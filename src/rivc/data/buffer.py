@@ -79,7 +79,8 @@ class ReplayBuffer:
 
     def add(self, batch: Transitions) -> None:
         if batch.obs.shape[1:] != self.obs_shape:
-            raise ValueError(f"observation shape {batch.obs.shape[1:]} != buffer's {self.obs_shape}")
+            raise ValueError(
+                f"observation shape {batch.obs.shape[1:]} != buffer's {self.obs_shape}")
         new = batch.arrays()
         for k, old in self._data.items():
             self._data[k] = np.concatenate([old, new[k].astype(old.dtype, copy=False)])[

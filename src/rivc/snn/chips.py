@@ -16,7 +16,10 @@ MAX_DEFAULT_TIMESTEP_BITS = 8
 
 @dataclass(frozen=True)
 class ChipProfile:
-    """What a neurochip can represent. ``None`` means "whatever the QNN has" (no re-quantization)."""
+    """What a neurochip can represent.
+
+    ``None`` means "whatever the QNN has" (no re-quantization).
+    """
 
     name: str
     input_weight_bits: int | None
