@@ -10,12 +10,13 @@ import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 
+from rivc.algos.methods import METHODS as _METHODS
 from rivc.quant import FLOAT_BITS
 from rivc.snn.chips import PROFILES
 from rivc.snn.core import NEURONS
 
-METHODS = ("rivc",)
-"""Training methods (SPEC §7). More arrive with the baselines."""
+METHODS = tuple(_METHODS)
+"""Training methods (SPEC §7), see :mod:`rivc.algos.methods`."""
 
 
 def _f(default, help: str, **kw):
@@ -45,6 +46,8 @@ class TrainConfig:
     neuron: str = _f("rate-exact", f"IF neuron variant, one of {NEURONS}")
     profile: str = _f("ideal", f"chip profile, one of {tuple(PROFILES)}")
     timesteps: int | None = _f(None, "SNN timesteps per action; default 2^k − 1 (at most 255)")
+    norm_percentile: float = _f(99.9, "percentile of activations that DRL2SNN's normalization "
+                                      "maps to the threshold, in (0, 100]; 100 = max")
     n_envs: int | None = _f(None, "environments the edge runs in lockstep; default E")
     seed: int = _f(0, "seed of everything (weights, episodes, minibatches, noise)")
     device: str = _f("cpu", "torch device of the learner (cpu, cuda)")
@@ -116,6 +119,8 @@ def _validate(c: TrainConfig) -> None:
     _need(isinstance(c.hidden, tuple) and len(c.hidden) >= 1
           and all(_is_int(h) and h >= 1 for h in c.hidden),
           f"hidden must be one or more positive layer widths, got {c.hidden!r}")
+    _need(_is_num(c.norm_percentile) and 0 < c.norm_percentile <= 100,
+          f"norm_percentile must be in (0, 100], got {c.norm_percentile!r}")
     _need(c.neuron in NEURONS, f"neuron must be one of {NEURONS}, got {c.neuron!r}")
     _need(c.profile in PROFILES, f"profile must be one of {tuple(PROFILES)}, got {c.profile!r}")
     _need(_is_int(c.seed) and c.seed >= 0, f"seed must be a non-negative integer, got {c.seed!r}")

@@ -12,8 +12,8 @@ from safetensors.torch import load_file
 from rivc.config import TrainConfig
 from rivc.data.rollout import run_episodes
 from rivc.envs import make_env
-from rivc.loop import SoftmaxPolicy, derive_seed
-from rivc.nets import QNet, mlp
+from rivc.loop import SoftmaxPolicy, build_net, derive_seed
+from rivc.nets import QNet
 from rivc.run import CONFIG, POLICY, latest_checkpoint
 from rivc.snn import SNN, agreement_rate
 
@@ -31,9 +31,9 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, SNN, QNet]:
     if ckpt is None:
         raise ValueError(f"{run_dir} has no checkpoint yet (no iteration completed)")
     state = load_file(str(ckpt / "theta_f.safetensors"))
-    dims = [state["layers.0.weight"].shape[1]] + [
-        state[f"layers.{i}.weight"].shape[0] for i in range(len(cfg.hidden) + 1)]
-    qnet = mlp(dims[0], tuple(dims[1:-1]), dims[-1], bits=cfg.bits, sigma=cfg.sigma)
+    n_layers = len(cfg.hidden) + 1
+    qnet = build_net(cfg, (state["layers.0.weight"].shape[1],),
+                     state[f"layers.{n_layers - 1}.weight"].shape[0])
     qnet.load_state_dict(state)
     return cfg, snn, qnet
 

@@ -23,13 +23,14 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from rivc.algos.cvi import cvi_targets, softmax_policy, td_loss
+from rivc.algos.cvi import cvi_targets, dqn_targets, softmax_policy, td_loss
+from rivc.algos.methods import Method, get_method
 from rivc.config import TrainConfig
 from rivc.data.buffer import ReplayBuffer
 from rivc.data.rollout import Rollout, run_episodes
 from rivc.envs import make_env
 from rivc.nets import QNet, mlp
-from rivc.snn import SNN, agreement_rate, convert
+from rivc.snn import FPNN, SNN, agreement_rate, convert, default_timesteps, get_profile, normalize
 
 # ---------------------------------------------------------------------------------- seeding
 
@@ -47,10 +48,11 @@ STREAM_EPISODES, STREAM_UPDATE = 1, 2
 
 @dataclass(frozen=True)
 class PolicyArtifact:
-    """A policy as the edge receives it: SNN data, its version, and how to sample from it."""
+    """A policy as the edge receives it: the runtime's data, its version, how to sample."""
 
     version: int
-    snn: SNN
+    runtime: SNN | FPNN
+    """What the edge runs: the SNN θs (every method but FPNN-CVI) or the FPNN itself."""
     beta: float
     seed: int
     """Seeds this version's episodes (environment resets and action sampling)."""
@@ -93,7 +95,7 @@ class LocalCollector:
     def collect(self, policy: PolicyArtifact, *, n_episodes: int) -> Rollout:
         rng = np.random.default_rng(policy.seed)
         seeds = rng.integers(0, 2**31 - 1, size=n_episodes).tolist()
-        act = SoftmaxPolicy(policy.snn, beta=policy.beta, seed=int(rng.integers(2**62)))
+        act = SoftmaxPolicy(policy.runtime, beta=policy.beta, seed=int(rng.integers(2**62)))
         return run_episodes(self.envs, act, seeds=seeds, policy_version=policy.version)
 
     def close(self) -> None:
@@ -107,14 +109,25 @@ class LocalCollector:
 @torch.no_grad()
 def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
                     chunk: int = 8192) -> torch.Tensor:
-    """CVI targets ``y`` for all of D with θ⁻ = the current θf (no noise), SPEC §3."""
+    """Targets ``y`` for all of D with θ⁻ = the current θf (no noise), SPEC §3.
+
+    CVI with α (``rivc``, ``rivc-no-quant``, ``fpnn-cvi``), CVI with α = 0 (``rivc-no-gio``),
+    or the DQN max target (``drl2snn``), as the config's method says.
+    """
+    method = get_method(cfg.method)
+    alpha = cfg.alpha if method.gio else 0.0
     ys = []
     for s in range(0, len(data["actions"]), chunk):
         sl = slice(s, s + chunk)
+        p_next = qnet(data["next_obs"][sl])
+        if method.target == "dqn":
+            ys.append(dqn_targets(p_next=p_next, rewards=data["rewards"][sl],
+                                  terminated=data["terminated"][sl], gamma=cfg.gamma))
+            continue
         ys.append(cvi_targets(
-            p_next=qnet(data["next_obs"][sl]), p_now=qnet(data["obs"][sl]),
+            p_next=p_next, p_now=qnet(data["obs"][sl]),
             actions=data["actions"][sl], rewards=data["rewards"][sl],
-            terminated=data["terminated"][sl], alpha=cfg.alpha, beta=cfg.beta, gamma=cfg.gamma,
+            terminated=data["terminated"][sl], alpha=alpha, beta=cfg.beta, gamma=cfg.gamma,
         ))
     return torch.cat(ys)
 
@@ -154,25 +167,64 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
     return float(total) / max(steps, 1), steps
 
 
+def build_net(cfg: TrainConfig, obs_shape: tuple[int, ...], n_actions: int) -> QNet:
+    """The network the config's method trains: a k-bit QNN, or fp32 (k = 32)."""
+    method = get_method(cfg.method)
+    if len(obs_shape) != 1:
+        raise ValueError(f"the MLP needs flat observations, got shape {obs_shape}")
+    return mlp(obs_shape[0], cfg.hidden, n_actions, bits=cfg.bits if method.quantized else 32,
+               sigma=cfg.sigma, activation=method.activation)
+
+
+def chip_timesteps(cfg: TrainConfig) -> int:
+    """SNN timesteps: the config's, else ``2^k − 1`` for the config's bits (and the chip's).
+
+    fp32 methods use the same chip timesteps as the k-bit ones, so that only the training
+    differs between methods.
+    """
+    if cfg.timesteps is not None:
+        return cfg.timesteps
+    chip_bits = get_profile(cfg.profile).activation_bits
+    return default_timesteps(cfg.bits if chip_bits is None else min(cfg.bits, chip_bits))
+
+
 class Learner:
     """The server side: θf, its optimizer, the replay D, conversion and the update."""
 
     def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int) -> None:
         self.cfg = cfg
+        self.method: Method = get_method(cfg.method)
         torch.manual_seed(derive_seed(cfg.seed, 0))
-        if len(obs_shape) != 1:
-            raise ValueError(f"the MLP needs flat observations, got shape {obs_shape}")
-        self.qnet = mlp(obs_shape[0], cfg.hidden, n_actions, bits=cfg.bits, sigma=cfg.sigma)
+        self.obs_shape = tuple(obs_shape)
+        self.qnet = build_net(cfg, obs_shape, n_actions)
         self.qnet.to(cfg.device)
         self.opt = torch.optim.Adam(self.qnet.parameters(), lr=cfg.lr, fused=True)
         self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape)
 
-    def policy(self, version: int) -> PolicyArtifact:
-        """θs = convert(Q(θf)) as policy ``version``."""
-        snn = convert(_cpu_copy(self.qnet), profile=self.cfg.profile, neuron=self.cfg.neuron,
-                      timesteps=self.cfg.timesteps)
-        return PolicyArtifact(version=version, snn=snn, beta=self.cfg.beta,
-                              seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+    def snn(self) -> SNN:
+        """θs = convert(Q(θf)), or the normalized fp32 net on D's states (DRL2SNN, FPNN-CVI)."""
+        cfg, net = self.cfg, _cpu_copy(self.qnet)
+        if self.method.conversion == "qnn":
+            return convert(net, profile=cfg.profile, neuron=cfg.neuron,
+                           timesteps=chip_timesteps(cfg))
+        return normalize(net, self.normalization_states(), neuron=cfg.neuron,
+                         timesteps=chip_timesteps(cfg), percentile=cfg.norm_percentile)
+
+    def normalization_states(self) -> torch.Tensor:
+        """The states in D; before any data, standard-normal states of the observation shape
+        (only the first, untrained policy is normalized on those)."""
+        if len(self.buffer):
+            return self.buffer.tensors()["obs"]
+        gen = torch.Generator().manual_seed(derive_seed(self.cfg.seed, 0, 3))
+        return torch.randn(256, *self.obs_shape, generator=gen)
+
+    def policy(self, version: int) -> tuple[PolicyArtifact, SNN]:
+        """Policy ``version`` for the edge, and the SNN θs (the same unless FPNN-CVI)."""
+        snn = self.snn()
+        runtime = snn if self.method.sampler == "snn" else FPNN.from_net(_cpu_copy(self.qnet))
+        artifact = PolicyArtifact(version=version, runtime=runtime, beta=self.cfg.beta,
+                                  seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+        return artifact, snn
 
     def agreement(self, snn: SNN, states: np.ndarray) -> float:
         return agreement_rate(_cpu_copy(self.qnet), snn, torch.as_tensor(states))
@@ -201,12 +253,12 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
     """One pass of Algorithm 1; returns the iteration's metrics row (SPEC §5 log)."""
     cfg = learner.cfg
     t0 = time.perf_counter()
-    artifact = learner.policy(iteration)
+    artifact, snn = learner.policy(iteration)
     t1 = time.perf_counter()
     rollout = collector.collect(artifact, n_episodes=cfg.episodes)
     t2 = time.perf_counter()
     learner.buffer.add(rollout.transitions)
-    agreement = learner.agreement(artifact.snn, rollout.transitions.obs)
+    agreement = learner.agreement(snn, rollout.transitions.obs)
     t3 = time.perf_counter()
     loss, steps = learner.update(iteration)
     t4 = time.perf_counter()

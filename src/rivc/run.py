@@ -214,7 +214,7 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             rows.append(row)
             with open(run_dir / METRICS, "a") as f:
                 f.write(json.dumps(row) + "\n")
-            learner.policy(i + 1).snn.save(run_dir / POLICY)
+            learner.snn().save(run_dir / POLICY)
             save_checkpoint(run_dir, learner, i)
             plot_learning_curve(rows, run_dir / CURVE, title=f"{cfg.env} — {cfg.method}")
             progress(format_row(row, cfg.iterations))

@@ -1,0 +1,132 @@
+import numpy as np
+import pytest
+import torch
+
+from rivc.algos.methods import METHODS, get_method
+from rivc.config import preset
+from rivc.data.buffer import Transitions
+from rivc.loop import Learner, LocalCollector, compute_targets
+from rivc.nets import mlp
+from rivc.quant import FLOAT_BITS
+from rivc.snn import FPNN, SNN, layer_scales, normalize
+
+
+def learner(method, **kw):
+    cfg = preset("tiny", method=method, **kw)
+    return Learner(cfg, obs_shape=(4,), n_actions=2)
+
+
+def test_every_method_has_a_name_and_is_selectable():
+    assert set(METHODS) == {"rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "fpnn-cvi"}
+    with pytest.raises(ValueError, match="unknown method 'sarsa'"):
+        get_method("sarsa")
+
+
+@pytest.mark.parametrize("method,bits,activation", [
+    ("rivc", 4, "relu_q"), ("rivc-no-gio", 4, "relu_q"), ("rivc-no-quant", FLOAT_BITS, "relu_q"),
+    ("drl2snn", FLOAT_BITS, "relu"), ("fpnn-cvi", FLOAT_BITS, "relu")])
+def test_what_is_trained(method, bits, activation):
+    net = learner(method).qnet
+    assert net.bits == bits and net.activation == activation
+    x = torch.randn(8, 4)
+    w = [p.detach() for p in net.parameters()]
+    if bits == FLOAT_BITS:  # not quantized: the forward pass is the plain fp32 math
+        h = torch.relu(x @ w[0].T) if activation == "relu" else (x @ w[0].T).clamp(0, 1)
+        h = torch.relu(h @ w[1].T) if activation == "relu" else (h @ w[1].T).clamp(0, 1)
+        torch.testing.assert_close(net(x), h @ w[2].T, rtol=0, atol=1e-6)
+    else:
+        assert not torch.allclose(net(x), torch.relu(torch.relu(x @ w[0].T) @ w[1].T) @ w[2].T)
+
+
+# D holds one transition (s0, a=0, r=1, s1); the expected target is written out from the
+# learner's own P(s0), P(s1) with each method's formula.
+def one_transition(terminated=False):
+    return Transitions(
+        obs=np.array([[0.1, -0.2, 0.3, 0.0]], np.float32), actions=np.array([0]),
+        rewards=np.array([1.0], np.float32),
+        next_obs=np.array([[0.2, 0.1, -0.1, 0.4]], np.float32),
+        terminated=np.array([terminated]), truncated=np.array([False]),
+        policy_version=np.array([0]))
+
+
+@pytest.mark.parametrize("method", ["rivc", "rivc-no-gio", "drl2snn", "fpnn-cvi"])
+def test_which_target(method):
+    lr = learner(method, alpha=0.9, beta=2.0, gamma=0.8)
+    lr.buffer.add(one_transition())
+    data = lr.buffer.tensors()
+    y = compute_targets(lr.qnet, data, lr.cfg).item()
+    with torch.no_grad():
+        pn = lr.qnet(data["next_obs"])[0].double()
+        p = lr.qnet(data["obs"])[0].double()
+    mm = lambda v: (torch.logsumexp(2.0 * v, 0) - np.log(2)) / 2.0  # noqa: E731
+    if method == "drl2snn":
+        expected = 1 + 0.8 * pn.max()
+    elif method == "rivc-no-gio":
+        expected = 1 + 0.8 * mm(pn)
+    else:
+        expected = 1 + 0.8 * mm(pn) + 0.9 * (p[0] - mm(p))
+    assert y == pytest.approx(float(expected), rel=1e-5, abs=1e-5)
+
+
+@pytest.mark.parametrize("method,runtime", [("rivc", SNN), ("rivc-no-gio", SNN),
+                                            ("rivc-no-quant", SNN), ("drl2snn", SNN),
+                                            ("fpnn-cvi", FPNN)])
+def test_who_samples(method, runtime):
+    lr = learner(method)
+    artifact, snn = lr.policy(0)
+    assert isinstance(artifact.runtime, runtime) and isinstance(snn, SNN)
+    # the collected actions are the runtime's own: with a huge β sampling is its argmax
+    col = LocalCollector(env_id="CartPole-v1", horizon=20, n_envs=2)
+    greedy = type(artifact)(version=0, runtime=artifact.runtime, beta=1e6, seed=1)
+    ro = col.collect(greedy, n_episodes=2)
+    obs = torch.as_tensor(ro.transitions.obs)
+    p = artifact.runtime(obs)
+    gap = (p.max(1).values - p.min(1).values) > 1e-3
+    assert np.array_equal(ro.transitions.actions[gap.numpy()], p.argmax(1).numpy()[gap.numpy()])
+
+
+def test_fpnn_runtime_equals_the_network():
+    lr = learner("fpnn-cvi")
+    x = torch.randn(16, 4)
+    torch.testing.assert_close(FPNN.from_net(lr.qnet)(x), lr.qnet(x).detach(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["rivc-no-quant", "drl2snn"])
+def test_fp32_weights_reach_the_snn_unquantized(method):
+    lr = learner(method)
+    lr.buffer.add(one_transition())
+    snn = lr.snn()
+    assert all(layer.grid == 1 for layer in snn.layers)
+    w0 = lr.qnet.layers[0].weight.detach()
+    ratio = snn.layers[0].weight / w0  # identity (no-quant) or a single positive scale
+    assert torch.allclose(ratio, ratio.flatten()[0].expand_as(ratio), rtol=1e-5)
+    assert len(torch.unique(snn.layers[1].weight)) > 64  # not on a few-level grid
+
+
+def test_normalization_maps_each_layers_max_activation_to_the_threshold():
+    torch.manual_seed(0)
+    net = mlp(4, (32, 16), 3, bits=32, activation="relu")
+    states = torch.randn(500, 4)
+    snn = normalize(net, states, percentile=100.0, timesteps=31)
+    w = [layer.weight for layer in snn.layers]
+    a1 = torch.relu(states @ w[0].T)
+    a2 = torch.relu(a1 @ w[1].T)
+    assert a1.max().item() == pytest.approx(1.0, rel=1e-5)  # threshold ϑ = 1
+    assert a2.max().item() == pytest.approx(1.0, rel=1e-5)
+    # the output is decoded in the network's own units: normalized ANN output == original
+    torch.testing.assert_close(a2 @ w[2].T, net(states).detach(), rtol=1e-4, atol=1e-4)
+    lams = layer_scales(net, states, percentile=100.0)
+    z1 = torch.relu(states @ net.layers[0].weight.detach().T)
+    assert lams[0] == pytest.approx(z1.max().item(), rel=1e-6)
+    # the 99.9th percentile is at most the max, and the SNN then mostly agrees with the net
+    assert layer_scales(net, states, percentile=99.9)[0] <= lams[0]
+    agree = (normalize(net, states, timesteps=63)(states).argmax(1) == net(states).argmax(1))
+    assert agree.float().mean() > 0.8
+
+
+def test_normalize_rejects_quantized_nets_and_bad_percentiles():
+    with pytest.raises(ValueError, match="fp32"):
+        normalize(mlp(4, (8,), 2, bits=4), torch.randn(4, 4))
+    with pytest.raises(ValueError, match="percentile must be in"):
+        layer_scales(mlp(4, (8,), 2, bits=32, activation="relu"), torch.randn(4, 4),
+                     percentile=0)
