@@ -7,6 +7,7 @@ the config cannot disagree. A value given on the command line overrides the pres
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import types
@@ -14,9 +15,10 @@ import typing
 from dataclasses import fields
 from pathlib import Path
 
+from rivc.algos.rstdp import RSTDPConfig
 from rivc.config import PRESETS, TrainConfig, preset
 
-_SKIP = {"preset"}
+_SKIP = {"preset", "rstdp"}
 
 
 def _field_type(f) -> tuple[type, bool]:
@@ -50,6 +52,14 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
         )
 
 
+def _add_rstdp_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("R-STDP (method r-stdp)")
+    for f in fields(RSTDPConfig):
+        g.add_argument(f"--rstdp-{f.name.replace('_', '-')}", dest=f"rstdp__{f.name}",
+                       type=type(f.default), default=None, metavar=f.name.upper(),
+                       help=f"{f.metadata['help']} [default: {f.default}]")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rivc",
@@ -68,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(only --iterations may be changed)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_config_options(t)
+    _add_rstdp_options(t)
 
     e = sub.add_parser("eval", help="run a saved SNN (and its QNN) policy for N episodes",
                        description="Episodes with the run's saved SNN and QNN policies, the "
@@ -79,6 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--greedy", action="store_true",
                    help="take argmax actions instead of sampling softmax(β·P)")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+    c = sub.add_parser("compare", help="every method on one preset over several seeds",
+                       description="The paper's method comparison: runs each (method, seed) "
+                                   "into OUT/<method>__<seed>, reusing or resuming runs already "
+                                   "there, then writes summary.md, summary.json and "
+                                   "comparison.png.")
+    c.add_argument("--preset", default="cartpole-quick", help="[default: cartpole-quick]")
+    c.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                   help="methods to compare [default: all]")
+    c.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="[default: 0 1 2]")
+    c.add_argument("--iterations", type=int, default=None, help="override the preset's I")
+    c.add_argument("--out", type=Path, default=None,
+                   help="folder of the runs [default: runs/compare__<preset>]")
     return parser
 
 
@@ -88,6 +112,10 @@ def _overrides(args: argparse.Namespace) -> dict:
         v = getattr(args, f.name, None)
         if f.name not in _SKIP and v is not None:
             out[f.name] = tuple(v) if isinstance(v, list) else v
+    rstdp = {f.name: getattr(args, f"rstdp__{f.name}") for f in fields(RSTDPConfig)
+             if getattr(args, f"rstdp__{f.name}", None) is not None}
+    if rstdp:
+        out["rstdp"] = dataclasses.replace(RSTDPConfig(), **rstdp)
     return out
 
 
@@ -119,11 +147,31 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(json.dumps(res))
         return 0
     for name in ("snn", "qnn"):
+        if name not in res:
+            continue
         r = res[name]
         print(f"{name.upper()} policy: reward {r['mean']:.1f} ± {r['std']:.1f} over "
               f"{len(r['returns'])} episodes: {' '.join(f'{x:.0f}' for x in r['returns'])}")
-    print(f"agreement (argmax QNN == SNN on {res['states']} SNN states): {res['agreement']:.3f}")
+    if res["agreement"] is not None:
+        print(f"agreement (argmax QNN == SNN on {res['states']} SNN states): "
+              f"{res['agreement']:.3f}")
     return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from rivc.experiments.compare import default_methods, run_all
+
+    methods = args.methods or default_methods()
+    over = {} if args.iterations is None else {"iterations": args.iterations}
+    run_all(preset_name=args.preset, methods=methods, seeds=args.seeds,
+            out=args.out or Path("runs") / f"compare__{args.preset}", overrides=over,
+            progress=lambda s: print(s, flush=True))
+    out = args.out or Path("runs") / f"compare__{args.preset}"
+    print((out / "summary.md").read_text())
+    return 0
+
+
+_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "compare": _cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return _cmd_train(args) if args.command == "train" else _cmd_eval(args)
+        return _COMMANDS[args.command](args)
     except ValueError as e:
         print(f"rivc {args.command}: error: {e}", file=sys.stderr)
         return 2

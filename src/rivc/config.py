@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 from rivc.algos.methods import METHODS as _METHODS
+from rivc.algos.rstdp import RSTDPConfig
 from rivc.quant import FLOAT_BITS
 from rivc.snn.chips import PROFILES
 from rivc.snn.core import NEURONS
@@ -52,6 +53,8 @@ class TrainConfig:
     seed: int = _f(0, "seed of everything (weights, episodes, minibatches, noise)")
     device: str = _f("cpu", "torch device of the learner (cpu, cuda)")
     threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice")
+    rstdp: RSTDPConfig = field(default_factory=RSTDPConfig,
+                               metadata={"help": "R-STDP hyperparameters (method r-stdp)"})
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -84,6 +87,8 @@ class TrainConfig:
         d = dict(d)
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
+        if isinstance(d.get("rstdp"), dict):
+            d["rstdp"] = RSTDPConfig(**d["rstdp"])
         return cls(**d)
 
 

@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from rivc.algos.methods import get_method
+from rivc.algos.rstdp import RSTDPNet
 from rivc.config import TrainConfig
 from rivc.data.rollout import run_episodes
 from rivc.envs import make_env
@@ -16,20 +18,33 @@ from rivc.loop import SoftmaxPolicy, build_net, derive_seed
 from rivc.nets import QNet
 from rivc.run import CONFIG, POLICY, latest_checkpoint
 from rivc.snn import SNN, agreement_rate
+from rivc.snn.core import read_safetensors_metadata
 
 
-def load_run(run_dir: Path) -> tuple[TrainConfig, SNN, QNet]:
-    """The config, the saved SNN policy and the QNN (θf of the last checkpoint) of a run."""
+def load_policy(path: Path) -> SNN | RSTDPNet:
+    """A saved policy file: ``rivc-snn`` (converted SNN) or ``rivc-rstdp`` (R-STDP's SNN)."""
+    data = Path(path).read_bytes()
+    fmt = read_safetensors_metadata(data).get("format")
+    if fmt == "rivc-rstdp":
+        return RSTDPNet.from_bytes(data)
+    return SNN.from_bytes(data)
+
+
+def load_run(run_dir: Path) -> tuple[TrainConfig, SNN | RSTDPNet, QNet | None]:
+    """The config, the saved SNN policy and the QNN (θf of the last checkpoint) of a run;
+    ``None`` for the QNN of an R-STDP run (it trains the SNN itself)."""
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG).exists():
         raise ValueError(f"{run_dir} is not a run directory (no {CONFIG})")
     cfg = TrainConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
     if not (run_dir / POLICY).exists():
         raise ValueError(f"{run_dir} has no {POLICY} yet (no iteration completed)")
-    snn = SNN.load(run_dir / POLICY)
+    snn = load_policy(run_dir / POLICY)
     ckpt = latest_checkpoint(run_dir)
     if ckpt is None:
         raise ValueError(f"{run_dir} has no checkpoint yet (no iteration completed)")
+    if get_method(cfg.method).learner == "rstdp":
+        return cfg, snn, None
     state = load_file(str(ckpt / "theta_f.safetensors"))
     n_layers = len(cfg.hidden) + 1
     qnet = build_net(cfg, (state["layers.0.weight"].shape[1],),
@@ -52,6 +67,8 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
     out = {}
     states = None
     for name, p_fn in (("snn", snn), ("qnn", qnet)):
+        if p_fn is None:
+            continue
         act = SoftmaxPolicy(p_fn, beta=cfg.beta, seed=derive_seed(seed, 1), greedy=greedy)
         ro = run_episodes([env], act, seeds=seeds)
         out[name] = _summary(ro.episode_returns)
@@ -59,5 +76,6 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
             states = ro.transitions.obs
     env.close()
     out["states"] = len(states)
-    out["agreement"] = agreement_rate(qnet, snn, torch.as_tensor(states))
+    out["agreement"] = (None if qnet is None
+                        else agreement_rate(qnet, snn, torch.as_tensor(states)))
     return out

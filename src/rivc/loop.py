@@ -15,6 +15,7 @@ One iteration i::
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ import torch
 
 from rivc.algos.cvi import cvi_targets, dqn_targets, softmax_policy, td_loss
 from rivc.algos.methods import Method, get_method
+from rivc.algos.rstdp import RSTDPNet, returns_to_go, rstdp_delta, rstdp_step
 from rivc.config import TrainConfig
 from rivc.data.buffer import ReplayBuffer
 from rivc.data.rollout import Rollout, run_episodes
@@ -51,8 +53,8 @@ class PolicyArtifact:
     """A policy as the edge receives it: the runtime's data, its version, how to sample."""
 
     version: int
-    runtime: SNN | FPNN
-    """What the edge runs: the SNN θs (every method but FPNN-CVI) or the FPNN itself."""
+    runtime: SNN | FPNN | RSTDPNet
+    """What the edge runs: the SNN θs (R-STDP's own SNN; FPNN-CVI: the FPNN itself)."""
     beta: float
     seed: int
     """Seeds this version's episodes (environment resets and action sampling)."""
@@ -84,6 +86,9 @@ class SoftmaxPolicy:
             return p.argmax(-1).numpy()
         pi = softmax_policy(p.double(), self.beta)
         return torch.multinomial(pi, 1, generator=self.generator).squeeze(-1).numpy()
+
+
+Runtime = SNN | FPNN | RSTDPNet
 
 
 class LocalCollector:
@@ -229,6 +234,13 @@ class Learner:
     def agreement(self, snn: SNN, states: np.ndarray) -> float:
         return agreement_rate(_cpu_copy(self.qnet), snn, torch.as_tensor(states))
 
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """θf, for checkpoints."""
+        return {k: v.detach().cpu().contiguous() for k, v in self.qnet.state_dict().items()}
+
+    def load_state_tensors(self, state: dict[str, torch.Tensor]) -> None:
+        self.qnet.load_state_dict(state)
+
     def update(self, iteration: int) -> tuple[float, int]:
         """θ⁻ = θf, targets once, then C epochs (SPEC §5 step 3)."""
         data = self.buffer.tensors(self.cfg.device)
@@ -236,6 +248,71 @@ class Learner:
         return fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
                            epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
                            seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE))
+
+
+class RSTDPLearner:
+    """The learner of method ``r-stdp``: the SNN's weights, trained by R-STDP (no backprop).
+
+    Same interface as :class:`Learner`; the replay D is kept for bookkeeping, but each update
+    uses only the transitions of the policy version just collected (the rule is on-policy).
+    """
+
+    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int) -> None:
+        self.cfg = cfg
+        self.method = get_method(cfg.method)
+        rc = cfg.rstdp
+        flat = len(obs_shape) == 1
+        n_in = obs_shape[0] * rc.centers if flat else int(np.prod(obs_shape))
+        gen = torch.Generator().manual_seed(derive_seed(cfg.seed, 0))
+        w = torch.rand(n_actions, n_in, generator=gen) * rc.w_init
+        w = w * (rc.w_init / 2 * n_in / w.sum(1, keepdim=True))  # every action starts equal
+        self.net = RSTDPNet(weight=w,
+                            encoding="grf" if flat else "rate", centers=rc.centers,
+                            radius=rc.radius, timesteps=chip_timesteps(cfg),
+                            threshold=rc.threshold, neuron=cfg.neuron)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape)
+        self.opt = None
+        self.row_sums = self.net.weight.sum(1) if rc.scaling else None
+
+    def snn(self) -> RSTDPNet:
+        return self.net
+
+    def policy(self, version: int) -> tuple[PolicyArtifact, RSTDPNet]:
+        artifact = PolicyArtifact(version=version, runtime=self.net, beta=self.cfg.beta,
+                                  seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+        return artifact, self.net
+
+    def agreement(self, snn, states: np.ndarray) -> None:
+        """None: nothing is converted, the trained network is the SNN."""
+        return None
+
+    def update(self, iteration: int) -> tuple[None, int]:
+        """One R-STDP weight update from the iteration's episodes (``rivc.algos.rstdp``)."""
+        data = self.buffer.tensors()
+        mine = data["policy_version"] == iteration
+        obs, actions = data["obs"][mine], data["actions"][mine]
+        done = (data["terminated"][mine] | data["truncated"][mine]).numpy()
+        g = returns_to_go(data["rewards"][mine].numpy(), done, self.cfg.gamma)
+        modulator = torch.as_tensor((g - g.mean()) / (g.std() + 1e-8), dtype=torch.float32)
+        rc = self.cfg.rstdp
+        delta = rstdp_delta(self.net, obs, actions, modulator, rc)
+        weight = rstdp_step(self.net.weight, delta, len(actions), lr=rc.lr, w_min=rc.w_min,
+                            w_max=rc.w_max, row_sums=self.row_sums)
+        self.net = dataclasses.replace(self.net, weight=weight)
+        return None, 1
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return {"weight": self.net.weight.contiguous()}
+
+    def load_state_tensors(self, state: dict[str, torch.Tensor]) -> None:
+        self.net = dataclasses.replace(self.net, weight=state["weight"])
+
+
+def make_learner(cfg: TrainConfig, *, obs_shape: tuple[int, ...],
+                 n_actions: int) -> Learner | RSTDPLearner:
+    """The learner the config's method needs."""
+    cls = RSTDPLearner if get_method(cfg.method).learner == "rstdp" else Learner
+    return cls(cfg, obs_shape=obs_shape, n_actions=n_actions)
 
 
 def _cpu_copy(qnet: QNet) -> QNet:
@@ -249,7 +326,7 @@ def _cpu_copy(qnet: QNet) -> QNet:
 # ------------------------------------------------------------------------------ iteration
 
 
-def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dict:
+def run_iteration(learner: Learner | RSTDPLearner, collector: Collector, iteration: int) -> dict:
     """One pass of Algorithm 1; returns the iteration's metrics row (SPEC §5 log)."""
     cfg = learner.cfg
     t0 = time.perf_counter()
@@ -283,10 +360,12 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
 
 
 def format_row(row: dict, total: int) -> str:
+    agree = "  n/a" if row["agreement"] is None else f"{row['agreement']:.3f}"
+    loss = "     n/a" if row["loss"] is None else f"{row['loss']:8.4f}"
     return (
         f"iter {row['iteration'] + 1:>3}/{total}  "
         f"reward {row['reward_mean']:6.1f} ± {row['reward_std']:5.1f}  "
-        f"agree {row['agreement']:.3f}  loss {row['loss']:8.4f}  "
+        f"agree {agree}  loss {loss}  "
         f"collect {row['collect_s']:5.2f}s  convert {row['convert_s']:5.3f}s  "
         f"update {row['update_s']:5.2f}s ({row['grad_steps_per_s']:.0f} steps/s)"
     )

@@ -26,7 +26,15 @@ from safetensors.torch import load_file, save_file
 from rivc.config import TrainConfig
 from rivc.data.buffer import ReplayBuffer
 from rivc.io import atomic_write_json, atomic_write_text
-from rivc.loop import Learner, LocalCollector, ProgressFn, format_row, run_iteration
+from rivc.loop import (
+    Learner,
+    LocalCollector,
+    ProgressFn,
+    RSTDPLearner,
+    format_row,
+    make_learner,
+    run_iteration,
+)
 
 CONFIG, METRICS, CURVE, POLICY, CKPTS = (
     "config.json", "metrics.jsonl", "learning_curve.png", "snn_policy.safetensors", "checkpoints")
@@ -87,16 +95,17 @@ def _optimizer_from_safetensors(opt: torch.optim.Optimizer, path: Path) -> None:
     opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
 
 
-def save_checkpoint(run_dir: Path, learner: Learner, iteration: int) -> Path:
+def save_checkpoint(run_dir: Path, learner: Learner | RSTDPLearner, iteration: int) -> Path:
     ckpts = run_dir / CKPTS
     ckpts.mkdir(exist_ok=True)
     final = ckpts / f"iter_{iteration:04d}"
     tmp = ckpts / f".iter_{iteration:04d}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    state = {k: v.detach().cpu().contiguous() for k, v in learner.qnet.state_dict().items()}
-    save_file(state, str(tmp / "theta_f.safetensors"), metadata={"bits": str(learner.cfg.bits)})
-    _optimizer_to_safetensors(learner.opt, tmp / "optimizer.safetensors")
+    save_file(learner.state_tensors(), str(tmp / "theta_f.safetensors"),
+              metadata={"method": learner.cfg.method})
+    if learner.opt is not None:
+        _optimizer_to_safetensors(learner.opt, tmp / "optimizer.safetensors")
     learner.buffer.save(tmp / "buffer.npz")
     atomic_write_json(tmp / "state.json", {"iteration": iteration})
     shutil.rmtree(final, ignore_errors=True)
@@ -111,10 +120,11 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return done[-1] if done else None
 
 
-def load_checkpoint(learner: Learner, ckpt: Path) -> int:
+def load_checkpoint(learner: Learner | RSTDPLearner, ckpt: Path) -> int:
     """Restore θf, Adam and D from ``ckpt``; returns the iteration it completed."""
-    learner.qnet.load_state_dict(load_file(str(ckpt / "theta_f.safetensors")))
-    _optimizer_from_safetensors(learner.opt, ckpt / "optimizer.safetensors")
+    learner.load_state_tensors(load_file(str(ckpt / "theta_f.safetensors")))
+    if learner.opt is not None:
+        _optimizer_from_safetensors(learner.opt, ckpt / "optimizer.safetensors")
     learner.buffer = ReplayBuffer.load(ckpt / "buffer.npz")
     return int(json.loads((ckpt / "state.json").read_text())["iteration"])
 
@@ -148,7 +158,8 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str = "") -> None:
     ax1.set_title(title)
     ax1.grid(alpha=0.3)
     ax1.legend(loc="lower right")
-    ax2.plot(it, [r["agreement"] for r in rows], color="tab:green", marker="o", ms=3)
+    agree = [float("nan") if r["agreement"] is None else r["agreement"] for r in rows]
+    ax2.plot(it, agree, color="tab:green", marker="o", ms=3)
     ax2.set_ylim(0, 1.02)
     ax2.set_ylabel("agreement rate")
     ax2.set_xlabel("iteration")
@@ -167,9 +178,10 @@ def _collector_for(cfg: TrainConfig) -> LocalCollector:
     return LocalCollector(env_id=cfg.env, horizon=cfg.horizon, n_envs=cfg.lockstep_envs)
 
 
-def _learner_for(cfg: TrainConfig, collector: LocalCollector) -> Learner:
+def _learner_for(cfg: TrainConfig, collector: LocalCollector) -> Learner | RSTDPLearner:
     env = collector.envs[0]
-    return Learner(cfg, obs_shape=env.observation_space.shape, n_actions=int(env.action_space.n))
+    return make_learner(cfg, obs_shape=env.observation_space.shape,
+                        n_actions=int(env.action_space.n))
 
 
 def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print) -> Path:
@@ -193,7 +205,7 @@ def resume(run_dir: Path, *, iterations: int | None = None,
 
 
 def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: ProgressFn,
-          learner: Learner | None) -> Path:
+          learner: Learner | RSTDPLearner | None) -> Path:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     collector = _collector_for(cfg)

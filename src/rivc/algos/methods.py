@@ -10,6 +10,7 @@ samples*; the loop, the SNN simulator and the outputs are the same for all of th
 | rivc-no-quant  | fp32       | σ·clip(x,0,1)  | CVI, α       | float weights       | SNN     |
 | drl2snn        | fp32       | ReLU           | DQN max      | max-act. normalized | SNN     |
 | fpnn-cvi       | fp32       | ReLU           | CVI, α       | max-act. normalized | FPNN    |
+| r-stdp         | SNN itself | IF             | R-STDP       | none                | SNN     |
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class Method:
     sampler: str
     """``snn``: the converted SNN collects the samples; ``fpnn``: the fp32 net itself."""
     description: str
+    learner: str = "gradient"
+    """``gradient`` (backpropagation on θf) or ``rstdp`` (the SNN's weights, no backprop)."""
 
 
 METHODS: dict[str, Method] = {
@@ -49,6 +52,9 @@ METHODS: dict[str, Method] = {
                "DRL2SNN: fp32 ReLU DQN, max-activation normalized SNN every iteration"),
         Method("fpnn-cvi", False, "relu", "cvi", True, "normalize", "fpnn",
                "FPNN-CVI (upper bound): fp32 CVI, the FPNN itself samples"),
+        Method("r-stdp", False, "none", "rstdp", False, "none", "snn",
+               "R-STDP: the SNN trained directly by reward-modulated STDP (rivc.algos.rstdp)",
+               learner="rstdp"),
     )
 }
 

@@ -34,36 +34,36 @@ def run_episodes(
     """Run ``len(seeds)`` episodes (episode j reset with ``seeds[j]``) in waves of ``len(envs)``.
 
     Every episode runs until ``terminated`` or ``truncated``; the environments' own time limit
-    sets T.
+    sets T. The transitions come back episode by episode (each episode's steps contiguous, in
+    the order of ``seeds``), whatever order the lockstep stepped them in.
     """
     if not envs:
         raise ValueError("run_episodes needs at least one environment")
-    rows: dict[str, list] = {k: [] for k in
-                             ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")}
+    keys = ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")
+    rows: dict[str, list] = {k: [] for k in keys}
     returns: list[float] = []
     lengths: list[int] = []
     for start in range(0, len(seeds), len(envs)):
         wave = list(seeds[start : start + len(envs)])
         obs = [envs[j].reset(seed=int(s))[0] for j, s in enumerate(wave)]
+        episode: list[dict[str, list]] = [{k: [] for k in keys} for _ in wave]
         active = list(range(len(wave)))
-        ret = [0.0] * len(wave)
-        length = [0] * len(wave)
         while active:
-            batch = np.stack([obs[j] for j in active])
-            actions = act(batch)
+            actions = act(np.stack([obs[j] for j in active]))
             still = []
             for a, j in zip(actions, active):
                 nxt, r, term, trunc, _ = envs[j].step(int(a))
-                for k, v in zip(rows, (obs[j], int(a), float(r), nxt, bool(term), bool(trunc))):
-                    rows[k].append(v)
-                ret[j] += float(r)
-                length[j] += 1
+                for k, v in zip(keys, (obs[j], int(a), float(r), nxt, bool(term), bool(trunc))):
+                    episode[j][k].append(v)
                 obs[j] = nxt
                 if not (term or trunc):
                     still.append(j)
             active = still
-        returns += ret
-        lengths += length
+        for ep in episode:
+            for k in keys:
+                rows[k] += ep[k]
+            returns.append(float(sum(ep["rewards"])))
+            lengths.append(len(ep["actions"]))
     n = len(rows["actions"])
     transitions = Transitions(
         obs=np.asarray(rows["obs"]),

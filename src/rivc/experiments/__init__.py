@@ -1,0 +1,1 @@
+"""Experiments of the paper: method comparison (more to come: bit sweep, agreement study)."""

@@ -1,0 +1,113 @@
+"""Method comparison (paper §5.1, SPEC §8): every method on one preset over several seeds.
+
+    rivc compare --preset cartpole-quick --seeds 0 1 2 --out runs/compare
+
+Each (method, seed) is an ordinary run directory under ``--out``; existing complete runs are
+reused, unfinished ones resumed, so an interrupted comparison continues where it stopped. The
+result is ``summary.json``, ``summary.md`` (final SNN reward mean ± std over seeds, its ratio
+to RIVC next to the paper's, mean agreement) and ``comparison.png`` (learning curves).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from rivc.algos.methods import METHODS
+from rivc.config import preset
+from rivc.io import atomic_write_json, atomic_write_text
+from rivc.run import CONFIG, read_metrics, resume, train
+
+PAPER_RATIO_CARTPOLE = {"rivc": 1.0, "rivc-no-gio": 0.75, "rivc-no-quant": 0.75,
+                        "r-stdp": 0.14, "fpnn-cvi": 1.0, "drl2snn": None}
+"""Total reward relative to RIVC on CartPole as the paper reports it (SPEC §8; the paper
+gives no number for DRL2SNN on CartPole beyond its low agreement rate)."""
+
+
+def run_all(*, preset_name: str, methods: list[str], seeds: list[int], out: Path,
+            overrides: dict | None = None, progress=print) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, list[dict]] = {}
+    for method in methods:
+        for seed in seeds:
+            cfg = preset(preset_name, method=method, seed=seed, **(overrides or {}))
+            run_dir = out / f"{method}__{seed}"
+            done = len(read_metrics(run_dir)) if (run_dir / CONFIG).exists() else 0
+            if done >= cfg.iterations:
+                progress(f"{method} seed {seed}: done already")
+            elif (run_dir / CONFIG).exists():
+                resume(run_dir, progress=lambda s: None)
+            else:
+                progress(f"{method} seed {seed}: training ...")
+                train(cfg, run_dir, progress=lambda s: None)
+            rows = read_metrics(run_dir)
+            results.setdefault(method, []).append(
+                {"seed": seed, "rows": rows, "final": rows[-1]["reward_mean"]})
+            progress(f"{method} seed {seed}: final SNN reward {rows[-1]['reward_mean']:.1f}")
+    summary = summarize(results)
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "summary.md", table(summary, preset_name, seeds))
+    plot(results, out / "comparison.png", title=f"{preset_name}, seeds {seeds}")
+    return summary
+
+
+def summarize(results: dict[str, list[dict]]) -> dict:
+    summary = {}
+    base = np.mean([r["final"] for r in results["rivc"]]) if "rivc" in results else None
+    for method, runs in results.items():
+        finals = np.asarray([r["final"] for r in runs])
+        agree = [r["rows"][-1]["agreement"] for r in runs if r["rows"][-1]["agreement"] is not None]
+        summary[method] = {
+            "final_mean": float(finals.mean()), "final_std": float(finals.std()),
+            "finals": finals.tolist(),
+            "ratio_to_rivc": None if not base else float(finals.mean() / base),
+            "paper_ratio": PAPER_RATIO_CARTPOLE.get(method),
+            "agreement_mean": float(np.mean(agree)) if agree else None,
+            "seconds": float(np.mean([sum(x["collect_s"] + x["update_s"] + x["convert_s"]
+                                          for x in r["rows"]) for r in runs])),
+        }
+    return summary
+
+
+def table(summary: dict, preset_name: str, seeds: list[int]) -> str:
+    lines = [f"Final SNN reward (last iteration, mean ± std over seeds {seeds}), {preset_name}",
+             "", "| method | final reward | ratio to RIVC | paper's ratio | agreement | s/run |",
+             "|---|---|---|---|---|---|"]
+    for m, s in summary.items():
+        ratio = "—" if s["ratio_to_rivc"] is None else f"{s['ratio_to_rivc']:.2f}"
+        paper = "—" if s["paper_ratio"] is None else f"{s['paper_ratio']:.2f}"
+        agree = "n/a" if s["agreement_mean"] is None else f"{s['agreement_mean']:.2f}"
+        lines.append(f"| {m} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {ratio} | "
+                     f"{paper} | {agree} | {s['seconds']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict[str, list[dict]], path: Path, title: str = "") -> None:
+    """Mean SNN reward per iteration over seeds (band: ± std), one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for method, runs in results.items():
+        n = min(len(r["rows"]) for r in runs)
+        curves = np.asarray([[row["reward_mean"] for row in r["rows"][:n]] for r in runs])
+        it = np.arange(1, n + 1)
+        ax.plot(it, curves.mean(0), label=method)
+        ax.fill_between(it, curves.mean(0) - curves.std(0), curves.mean(0) + curves.std(0),
+                        alpha=0.15)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("SNN total reward per episode")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def default_methods() -> list[str]:
+    return list(METHODS)
