@@ -17,7 +17,8 @@ def learner(method, **kw):
 
 
 def test_every_method_has_a_name_and_is_selectable():
-    assert set(METHODS) == {"rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "fpnn-cvi"}
+    assert set(METHODS) == {"rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "fpnn-cvi",
+                            "r-stdp"}
     with pytest.raises(ValueError, match="unknown method 'sarsa'"):
         get_method("sarsa")
 
