@@ -137,9 +137,10 @@ PRESETS: dict[str, dict] = {
     # SPEC §6 / paper Table 2, unchanged: C = 1000 epochs is meant for a GPU.
     "paper": dict(preset="paper", batch_size=32, epochs=1000, iterations=50, episodes=10,
                   horizon=100, sigma=1.0, alpha=0.99, beta=1.0, gamma=0.97),
-    # Tuned for a 2-core CPU (docs/presets.md): fewer epochs and iterations.
-    "cartpole-quick": dict(preset="cartpole-quick", batch_size=32, epochs=20, iterations=20,
-                           episodes=10, horizon=100, lr=1e-3),
+    # Tuned for a 2-core CPU (docs/presets.md): C = 20 epochs instead of 1000, I = 25, a
+    # larger replay (U = 10000) so that failures stay in D once episodes reach T, Adam 2e-3.
+    "cartpole-quick": dict(preset="cartpole-quick", batch_size=32, epochs=20, iterations=25,
+                           episodes=10, horizon=100, buffer_size=10_000, lr=2e-3),
     # For tests: a few seconds.
     "tiny": dict(preset="tiny", hidden=(32, 32), batch_size=32, epochs=2, iterations=2,
                  episodes=2, horizon=20),

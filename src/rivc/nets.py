@@ -81,10 +81,26 @@ def mlp(
 ) -> QNet:
     """The bias-free quantized MLP ``in_dim → hidden... → n_actions``.
 
-    CartPole in the paper: 4 → 256 → 256 → 2.
+    CartPole in the paper: 4 → 256 → 256 → 2. See :func:`equal_output_rows` for the output
+    layer's initialization.
     """
     dims = [in_dim, *hidden, n_actions]
     layers = [
         QLinear(in_features=i, out_features=o, bits=bits) for i, o in zip(dims[:-1], dims[1:])
     ]
-    return QNet(layers, bits=bits, sigma=sigma, activation=activation)
+    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation))
+
+
+@torch.no_grad()
+def equal_output_rows(net: QNet) -> QNet:
+    """Start every action's output row from the same weights, so the first policy is uniform.
+
+    The quantizer is scale-invariant (``Q`` divides by ``max|tanh W|``), so the output layer
+    cannot be initialized "small": a random one gives P gaps of several units between actions
+    and ``softmax(β·P)`` with β = 1 then takes one action almost always — some seeds never try
+    the other and never learn. With equal rows ``P(s, a)`` is the same for every ``a`` at the
+    start; the gradient of the taken action's row breaks the symmetry at once.
+    """
+    w = net.layers[-1].weight
+    w.copy_(w[:1].expand_as(w))
+    return net

@@ -126,6 +126,12 @@ def test_mlp_forward_is_the_quantized_math():
     torch.testing.assert_close(net(x), h @ reference_q(w2, 3).T, rtol=0, atol=1e-6)
 
 
+def test_first_policy_is_uniform():
+    net = mlp(4, (32, 32), 3, bits=4)
+    p = net(torch.randn(16, 4))
+    assert torch.equal(p[:, 0], p[:, 1]) and torch.equal(p[:, 0], p[:, 2])
+
+
 def test_qlinear_rejects_bad_sizes():
     with pytest.raises(ValueError, match="in_features must be a positive integer, got 0"):
         QLinear(in_features=0, out_features=3, bits=4)
