@@ -1,0 +1,21 @@
+"""Slow tier for the baselines (docs/presets.md, issue notes for the measured runs)."""
+
+import numpy as np
+import pytest
+
+from rivc.config import preset
+from rivc.run import read_metrics, train
+
+pytestmark = pytest.mark.slow
+
+RANDOM_POLICY_REWARD = 22.9
+"""Mean total reward of uniformly random actions on CartPole-v1 capped at T = 100
+(500 episodes; std 11.7)."""
+
+
+def test_rstdp_improves_on_a_random_policy(tmp_path):
+    # measured (seeds 0, 1, 2): mean reward of the last 5 iterations 34, 47, 45
+    run = train(preset("cartpole-quick", method="r-stdp", seed=0), tmp_path / "r",
+                progress=print)
+    last5 = np.mean([r["reward_mean"] for r in read_metrics(run)[-5:]])
+    assert last5 >= RANDOM_POLICY_REWARD + 5, last5
