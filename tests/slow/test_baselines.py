@@ -15,7 +15,7 @@ RANDOM_POLICY_REWARD = 22.9
 
 def test_rstdp_improves_on_a_random_policy(tmp_path):
     # measured (seeds 0, 1, 2): mean reward of the last 5 iterations 34, 47, 45
-    run = train(preset("cartpole-quick", method="r-stdp", seed=0), tmp_path / "r",
+    run = train(preset("cartpole-quick", method="r-stdp", seed=0, threads=1), tmp_path / "r",
                 progress=print)
     last5 = np.mean([r["reward_mean"] for r in read_metrics(run)[-5:]])
     assert last5 >= RANDOM_POLICY_REWARD + 5, last5

@@ -10,7 +10,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_cartpole_quick_reaches_90(tmp_path):
-    run = train(preset("cartpole-quick", seed=0), tmp_path / "run", progress=print)
+    # threads=1: the measured run (docs/presets.md); float sums are then the same on any
+    # machine, so the trajectory is too.
+    run = train(preset("cartpole-quick", seed=0, threads=1), tmp_path / "run", progress=print)
     rows = read_metrics(run)
     assert len(rows) == preset("cartpole-quick").iterations
     first, last = rows[0], rows[-1]
