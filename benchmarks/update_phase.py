@@ -35,7 +35,7 @@ def replay(samples: int, seed: int) -> dict[str, torch.Tensor]:
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(capacity=samples, obs_shape=(4,))
     while len(buf) < samples:
-        ro = run_episodes([env], lambda o: rng.integers(0, 2, len(o)),
+        ro = run_episodes([env], lambda o, _: rng.integers(0, 2, len(o)),
                           seeds=rng.integers(0, 2**31, 20).tolist())
         buf.add(ro.transitions)
     return buf.tensors()

@@ -91,6 +91,50 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take argmax actions instead of sampling softmax(β·P)")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
+    sv = sub.add_parser("serve", help="the learner, serving edges over the network (ZeroMQ)",
+                        description="Algorithm 1 with the samples collected by `rivc edge` "
+                                    "processes. Options as for `rivc train`.")
+    sv.add_argument("--bind", default="tcp://127.0.0.1:5555",
+                    help="ZeroMQ endpoint to listen on [default: tcp://127.0.0.1:5555]; "
+                         "anything but loopback needs --keys")
+    sv.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                    help="CURVE keys made by `rivc keys DIR`: only edges listed in DIR/edges "
+                         "may connect, and all traffic is encrypted")
+    sv.add_argument("--edges", type=int, default=1, help="edges to wait for before the first "
+                                                          "iteration [default: 1]")
+    sv.add_argument("--episode-timeout", type=float, default=30.0, metavar="S",
+                    help="reassign an episode not back after S seconds [default: 30]")
+    sv.add_argument("--keep-stale", action="store_true",
+                    help="keep samples of older policy versions (default: count and drop)")
+    sv.add_argument("--max-transitions", type=int, default=100_000,
+                    help="largest sample batch accepted [default: 100000]")
+    sv.add_argument("--preset", default="cartpole-quick")
+    sv.add_argument("--out", type=Path, default=None)
+    sv.add_argument("--resume", type=Path, default=None, metavar="DIR")
+    sv.add_argument("--quiet", action="store_true")
+    _add_config_options(sv)
+
+    ed = sub.add_parser("edge", help="an edge: an environment and an SNN runtime",
+                        description="Connects to `rivc serve`, runs the episodes it is "
+                                    "assigned with the policy it is sent, sends the samples.")
+    ed.add_argument("--connect", default="tcp://127.0.0.1:5555")
+    ed.add_argument("--env", default="CartPole-v1", help="gymnasium id [default: CartPole-v1]")
+    ed.add_argument("--horizon", type=int, default=100, help="T [default: 100]")
+    ed.add_argument("--edge-id", default=None, help="a stable name [default: random]")
+    ed.add_argument("--key", type=Path, default=None, help="this edge's .key_secret file")
+    ed.add_argument("--server-key", type=Path, default=None, help="the learner's server.key")
+    ed.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                    help="seconds to wait for a reply before reconnecting [default: 10]")
+    ed.add_argument("--give-up", type=float, default=600.0, metavar="S",
+                    help="exit after S seconds without a learner [default: 600]")
+    ed.add_argument("--max-episodes", type=int, default=None)
+
+    k = sub.add_parser("keys", help="generate CURVE key pairs for a learner and its edges")
+    k.add_argument("dir", type=Path, help="folder to write (server.key, server.key_secret, "
+                                          "edges/<name>.key, <name>.key_secret)")
+    k.add_argument("--edges", nargs="+", default=["edge0"], metavar="NAME",
+                   help="edge names [default: edge0]")
+
     c = sub.add_parser("compare", help="every method on one preset over several seeds",
                        description="The paper's method comparison: runs each (method, seed) "
                                    "into OUT/<method>__<seed>, reusing or resuming runs already "
@@ -171,7 +215,64 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "compare": _cmd_compare}
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from rivc.edge.learner import NetworkCollector
+    from rivc.run import default_run_dir, load_config, resume, train
+
+    progress = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    over = _overrides(args)
+    cfg = load_config(args.resume) if args.resume else preset(args.preset, **over)
+    collector = NetworkCollector(bind=args.bind, env_id=cfg.env, horizon=cfg.horizon,
+                                 keys_dir=args.keys, max_transitions=args.max_transitions,
+                                 episode_timeout_s=args.episode_timeout,
+                                 keep_stale=args.keep_stale, log=progress)
+    progress(f"learner listening on {collector.endpoint}; waiting for {args.edges} edge(s)")
+    collector.wait_for_edges(args.edges)
+    if args.resume:
+        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=progress,
+                         collector=collector)
+    else:
+        run_dir = train(cfg, args.out or default_run_dir(cfg), progress=progress,
+                        collector=collector)
+    print(f"done: {run_dir}")
+    return 0
+
+
+def _cmd_edge(args: argparse.Namespace) -> int:
+    from rivc.edge.client import Edge
+
+    edge = Edge(connect=args.connect, env_id=args.env, horizon=args.horizon,
+                edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
+                timeout_s=args.timeout, log=lambda s: print(s, flush=True))
+    try:
+        n = edge.run(max_episodes=args.max_episodes, reconnect_s=args.give_up)
+    except TimeoutError as e:
+        print(f"rivc edge: {e}; stopping after {edge.episodes_done} episodes", flush=True)
+        return 0
+    finally:
+        edge.close()
+    print(f"edge {edge.edge_id}: {n} episodes")
+    return 0
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    import shutil
+
+    import zmq.auth
+
+    d = args.dir
+    (d / "edges").mkdir(parents=True, exist_ok=True)
+    zmq.auth.create_certificates(str(d), "server")
+    for name in args.edges:
+        public, secret = zmq.auth.create_certificates(str(d), name)
+        shutil.move(public, d / "edges" / f"{name}.key")
+        print(f"edge {name}: give it {secret} and {d / 'server.key'}")
+    print(f"learner: rivc serve --keys {d}  (accepts the public keys in {d / 'edges'})")
+    return 0
+
+
+_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "compare": _cmd_compare,
+             "serve": _cmd_serve, "edge": _cmd_edge, "keys": _cmd_keys}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,7 +69,8 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
     for name, p_fn in (("snn", snn), ("qnn", qnet)):
         if p_fn is None:
             continue
-        act = SoftmaxPolicy(p_fn, beta=cfg.beta, seed=derive_seed(seed, 1), greedy=greedy)
+        act = SoftmaxPolicy(p_fn, beta=cfg.beta, greedy=greedy,
+                            episode_seeds=[derive_seed(seed, 1, j) for j in range(episodes)])
         ro = run_episodes([env], act, seeds=seeds)
         out[name] = _summary(ro.episode_returns)
         if name == "snn":

@@ -70,22 +70,36 @@ class Collector(Protocol):
 
 class SoftmaxPolicy:
     """Action sampling ``a ~ softmax(β·P(s, ·))`` (paper Eq. 9; no ε-greedy), or argmax when
-    ``greedy``. ``p_fn`` maps observations ``[M, ...]`` to ``P`` ``[M, A]``: an SNN, a QNN."""
+    ``greedy``. ``p_fn`` maps observations ``[M, ...]`` to ``P`` ``[M, A]``: an SNN, a QNN.
 
-    def __init__(self, p_fn: Callable[[torch.Tensor], torch.Tensor], *, beta: float, seed: int,
-                 greedy: bool = False) -> None:
+    Each episode samples from its own generator, seeded by ``episode_seeds[j]``, so an
+    episode's actions depend only on its seed and the policy — not on which other episodes
+    ran beside it (in lockstep here, or on other edges over the network).
+    """
+
+    def __init__(self, p_fn: Callable[[torch.Tensor], torch.Tensor], *, beta: float,
+                 episode_seeds: list[int], greedy: bool = False) -> None:
         self.p_fn = p_fn
         self.beta = beta
         self.greedy = greedy
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generators = [torch.Generator().manual_seed(int(s)) for s in episode_seeds]
 
     @torch.no_grad()
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, episodes: list[int]) -> np.ndarray:
         p = self.p_fn(torch.as_tensor(obs, dtype=torch.float32))
         if self.greedy:
             return p.argmax(-1).numpy()
         pi = softmax_policy(p.double(), self.beta)
-        return torch.multinomial(pi, 1, generator=self.generator).squeeze(-1).numpy()
+        return np.array([int(torch.multinomial(pi[i], 1, generator=self.generators[j]))
+                         for i, j in enumerate(episodes)], dtype=np.int64)
+
+
+def episode_seeds(policy_seed: int, n_episodes: int) -> tuple[list[int], list[int]]:
+    """(environment reset seeds, action-sampling seeds) of a policy version's episodes."""
+    rng = np.random.default_rng(policy_seed)
+    resets = rng.integers(0, 2**31 - 1, size=n_episodes).tolist()
+    actions = rng.integers(0, 2**62, size=n_episodes).tolist()
+    return resets, actions
 
 
 Runtime = SNN | FPNN | RSTDPNet
@@ -97,11 +111,14 @@ class LocalCollector:
     def __init__(self, *, env_id: str, horizon: int, n_envs: int) -> None:
         self.envs = [make_env(env_id, horizon=horizon) for _ in range(n_envs)]
 
+    def spaces(self) -> tuple[tuple[int, ...], int]:
+        """(observation shape, number of actions), all the learner knows of the task."""
+        return self.envs[0].observation_space.shape, int(self.envs[0].action_space.n)
+
     def collect(self, policy: PolicyArtifact, *, n_episodes: int) -> Rollout:
-        rng = np.random.default_rng(policy.seed)
-        seeds = rng.integers(0, 2**31 - 1, size=n_episodes).tolist()
-        act = SoftmaxPolicy(policy.runtime, beta=policy.beta, seed=int(rng.integers(2**62)))
-        return run_episodes(self.envs, act, seeds=seeds, policy_version=policy.version)
+        resets, actions = episode_seeds(policy.seed, n_episodes)
+        act = SoftmaxPolicy(policy.runtime, beta=policy.beta, episode_seeds=actions)
+        return run_episodes(self.envs, act, seeds=resets, policy_version=policy.version)
 
     def close(self) -> None:
         for env in self.envs:
@@ -340,7 +357,8 @@ def run_iteration(learner: Learner | RSTDPLearner, collector: Collector, iterati
     loss, steps = learner.update(iteration)
     t4 = time.perf_counter()
     returns = np.asarray(rollout.episode_returns, dtype=np.float64)
-    return {
+    network = collector.iteration_stats() if hasattr(collector, "iteration_stats") else {}
+    return network | {
         "iteration": iteration,
         "policy_version": artifact.version,
         "reward_mean": float(returns.mean()),

@@ -178,38 +178,47 @@ def _collector_for(cfg: TrainConfig) -> LocalCollector:
     return LocalCollector(env_id=cfg.env, horizon=cfg.horizon, n_envs=cfg.lockstep_envs)
 
 
-def _learner_for(cfg: TrainConfig, collector: LocalCollector) -> Learner | RSTDPLearner:
-    env = collector.envs[0]
-    return make_learner(cfg, obs_shape=env.observation_space.shape,
-                        n_actions=int(env.action_space.n))
+def _learner_for(cfg: TrainConfig, collector) -> Learner | RSTDPLearner:
+    obs_shape, n_actions = collector.spaces()
+    return make_learner(cfg, obs_shape=obs_shape, n_actions=n_actions)
 
 
-def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print) -> Path:
-    """A new run of ``cfg`` in ``run_dir`` (created; must not already hold a run)."""
+def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,
+          collector=None) -> Path:
+    """A new run of ``cfg`` in ``run_dir`` (created; must not already hold a run).
+
+    ``collector`` (default: in-process :class:`LocalCollector`) is where samples come from,
+    e.g. a :class:`rivc.edge.learner.NetworkCollector`; the learner does not know which.
+    """
     run_dir = prepare_run_dir(run_dir)
     atomic_write_json(run_dir / CONFIG, cfg.to_dict())
-    return _loop(cfg, run_dir, start=0, progress=progress, learner=None)
+    return _loop(cfg, run_dir, start=0, progress=progress, collector=collector)
 
 
-def resume(run_dir: Path, *, iterations: int | None = None,
-           progress: ProgressFn = print) -> Path:
-    """Continue the run in ``run_dir`` from its last complete iteration (to ``iterations``)."""
+def load_config(run_dir: Path) -> TrainConfig:
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG).exists():
         raise ValueError(f"{run_dir} holds no run (no {CONFIG}) to resume")
-    cfg = TrainConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
+    return TrainConfig.from_dict(json.loads((run_dir / CONFIG).read_text()))
+
+
+def resume(run_dir: Path, *, iterations: int | None = None, progress: ProgressFn = print,
+           collector=None) -> Path:
+    """Continue the run in ``run_dir`` from its last complete iteration (to ``iterations``)."""
+    run_dir = Path(run_dir)
+    cfg = load_config(run_dir)
     if iterations is not None and iterations != cfg.iterations:
         cfg = cfg.replace(iterations=iterations)
         atomic_write_json(run_dir / CONFIG, cfg.to_dict())
-    return _loop(cfg, run_dir, start=None, progress=progress, learner=None)
+    return _loop(cfg, run_dir, start=None, progress=progress, collector=collector)
 
 
 def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: ProgressFn,
-          learner: Learner | RSTDPLearner | None) -> Path:
+          collector) -> Path:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    collector = _collector_for(cfg)
-    learner = learner or _learner_for(cfg, collector)
+    collector = collector or _collector_for(cfg)
+    learner = _learner_for(cfg, collector)
     rows = read_metrics(run_dir)
     if start is None:
         ckpt = latest_checkpoint(run_dir)

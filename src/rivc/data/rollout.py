@@ -10,8 +10,9 @@ import numpy as np
 
 from rivc.data.buffer import Transitions
 
-ActFn = Callable[[np.ndarray], np.ndarray]
-"""Maps a batch of observations ``[M, ...]`` to a batch of integer actions ``[M]``."""
+ActFn = Callable[[np.ndarray, list[int]], np.ndarray]
+"""Maps a batch of observations ``[M, ...]`` and the index of the episode each row belongs to
+(in ``seeds``) to a batch of integer actions ``[M]``."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ def run_episodes(
         episode: list[dict[str, list]] = [{k: [] for k in keys} for _ in wave]
         active = list(range(len(wave)))
         while active:
-            actions = act(np.stack([obs[j] for j in active]))
+            actions = act(np.stack([obs[j] for j in active]), [start + j for j in active])
             still = []
             for a, j in zip(actions, active):
                 nxt, r, term, trunc, _ = envs[j].step(int(a))

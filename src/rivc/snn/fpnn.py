@@ -36,6 +36,35 @@ class FPNN:
             sigma=net.sigma,
         )
 
+    def to_bytes(self) -> bytes:
+        """``rivc-fpnn`` format: tensors ``layers.<i>.weight`` and a JSON spec in the header."""
+        import json
+
+        from safetensors.torch import save
+
+        spec = {"kinds": list(self.kinds), "strides": list(self.strides),
+                "activation": self.activation, "sigma": self.sigma}
+        return save({f"layers.{i}.weight": w.contiguous() for i, w in enumerate(self.weights)},
+                    metadata={"format": "rivc-fpnn", "format_version": "1",
+                              "fpnn": json.dumps(spec, sort_keys=True)})
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> FPNN:
+        import json
+
+        from safetensors.torch import load
+
+        from rivc.snn.core import read_safetensors_metadata
+
+        meta = read_safetensors_metadata(data)
+        if meta.get("format") != "rivc-fpnn":
+            raise ValueError(f"not a rivc-fpnn file (format={meta.get('format')!r})")
+        spec = json.loads(meta["fpnn"])
+        tensors = load(data)
+        return cls(weights=tuple(tensors[f"layers.{i}.weight"] for i in range(len(spec["kinds"]))),
+                   kinds=tuple(spec["kinds"]), strides=tuple(spec["strides"]),
+                   activation=spec["activation"], sigma=float(spec["sigma"]))
+
     @torch.no_grad()
     def __call__(self, obs: Tensor) -> Tensor:
         x = torch.as_tensor(obs, dtype=torch.float32)
