@@ -1,0 +1,78 @@
+"""Wall time per iteration over the network against the in-process loop, same preset.
+
+Runs `rivc train` (in-process) and `rivc serve` + N `rivc edge` processes over loopback with
+the same config, and prints the wall time per iteration of each (from metrics: collect +
+convert + agreement + update), their ratio, the policy artifact size and the sample upload
+rate (bytes received by the learner per second of collection).
+
+    python benchmarks/network_overhead.py [--preset cartpole-quick] [--iterations 5]
+        [--epochs 2] [--edges 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+from rivc.config import preset
+from rivc.loop import build_net
+from rivc.run import read_metrics
+from rivc.snn import convert
+
+
+def rivc(*args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rivc.cli", *map(str, args)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def per_iteration(rows: list[dict]) -> float:
+    return sum(r["collect_s"] + r["convert_s"] + r["agreement_s"] + r["update_s"]
+               for r in rows) / len(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="cartpole-quick")
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--epochs", type=int, default=2, help="small C: collection-dominated")
+    ap.add_argument("--edges", type=int, default=1)
+    args = ap.parse_args()
+    cfg = preset(args.preset, iterations=args.iterations, epochs=args.epochs)
+    common = ["--preset", args.preset, "--iterations", args.iterations, "--epochs",
+              args.epochs, "--quiet"]
+    with tempfile.TemporaryDirectory() as tmp:
+        local, net = Path(tmp) / "local", Path(tmp) / "net"
+        assert rivc("train", *common, "--out", local).wait() == 0
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        serve = rivc("serve", *common, "--edges", args.edges, "--out", net,
+                     "--bind", f"tcp://127.0.0.1:{port}")
+        edges = [rivc("edge", "--connect", f"tcp://127.0.0.1:{port}", "--horizon",
+                      cfg.horizon, "--edge-id", f"e{i}", "--give-up", "10")
+                 for i in range(args.edges)]
+        assert serve.wait() == 0
+        for e in edges:
+            e.wait()
+        lr, nr = read_metrics(local), read_metrics(net)
+    qnet = build_net(cfg, (4,), 2)
+    size = len(convert(qnet, timesteps=15).to_bytes())
+    upload = sum(r["bytes_in"] for r in nr) / sum(r["collect_s"] for r in nr)
+    print(f"in-process: {per_iteration(lr):.3f} s/iteration (collect "
+          f"{sum(r['collect_s'] for r in lr) / len(lr):.3f} s)")
+    print(f"network ({args.edges} edge): {per_iteration(nr):.3f} s/iteration (collect "
+          f"{sum(r['collect_s'] for r in nr) / len(nr):.3f} s)")
+    print(f"ratio network / in-process: {per_iteration(nr) / per_iteration(lr):.2f}x")
+    print(f"same samples: {[r['samples'] for r in lr] == [r['samples'] for r in nr]}")
+    print(f"policy artifact (rivc-snn, {cfg.env} {cfg.hidden}): {size / 1024:.1f} KiB")
+    print(f"sample upload over loopback: {upload / 1024:.1f} KiB/s of collection "
+          "(edge-bound: the edge runs episodes one at a time)")
+
+
+if __name__ == "__main__":
+    main()
