@@ -18,7 +18,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-
 from rivc.config import preset
 from rivc.loop import build_net
 from rivc.run import read_metrics
