@@ -174,6 +174,8 @@ def learner_with_edge(tmp_path_factory):
     assert len(read_metrics(out)) == 3
     rows = read_metrics(out)
     assert sum(sum(r["rejected"].values()) for r in rows) >= 6  # every bad message counted
+    assert sum(r["stale"] for r in rows) >= 1 and sum(r["duplicates"] for r in rows) >= 1
+    assert sum(r["policy_transfer_s"] for r in rows) > 0
     sock.close(0)
     ctx.term()
 
@@ -208,6 +210,20 @@ def test_hostile_messages_get_error_replies(learner_with_edge, frame, code):
     sock, serve, _ = learner_with_edge
     reply = ask(sock, frame)
     assert reply["type"] == "error" and reply["code"] == code
+    assert serve.poll() is None
+
+
+def test_forged_stale_and_resent_batches(learner_with_edge):
+    sock, serve, _ = learner_with_edge
+    forged = bad_samples()  # well-formed, version 0, episode 0: never given to this edge
+    reply = ask(sock, forged)
+    if reply["type"] == "error":
+        assert reply["code"] == "not_assigned"
+    stale = decode(forged)
+    stale.update(version=-5, seq=2000)
+    first, again = ask(sock, encode(stale)), ask(sock, encode(stale))
+    assert first == {"v": SCHEMA_VERSION, "type": "ack", "seq": 2000, "duplicate": False}
+    assert again["type"] == "ack" and again["duplicate"] is True  # stored once: never
     assert serve.poll() is None
 
 

@@ -62,6 +62,7 @@ class Edge:
         self.sock = None
         self.runtimes: dict[int, object] = {}
         self.seq = itertools.count()
+        self.policy_s = 0.0
         self.episodes_done = 0
 
     # --------------------------------------------------------------------- connection
@@ -107,8 +108,11 @@ class Edge:
     # --------------------------------------------------------------------- work
     def _policy(self, assign: dict):
         version = assign["version"]
+        self.policy_s = 0.0
         if version not in self.runtimes:
+            t0 = time.monotonic()
             reply = self._request({"type": "get_policy", "version": version})
+            self.policy_s = time.monotonic() - t0
             if reply is None or reply["type"] != "policy":
                 return None
             digest = hashlib.sha256(reply["artifact"]).hexdigest()
@@ -126,6 +130,7 @@ class Edge:
         t = ro.transitions
         return {"type": "samples", "edge_id": self.edge_id, "version": assign["version"],
                 "seq": next(self.seq), "episode_ids": assign["episode_ids"],
+                "policy_s": self.policy_s,
                 "returns": ro.episode_returns, "lengths": ro.episode_lengths,
                 **{k: pack_array(getattr(t, k)) for k in
                    ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")}}

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import ipaddress
+import math
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -71,6 +72,8 @@ class _Iteration:
     action_seeds: list[int]
     pending: deque = field(default_factory=deque)
     assigned: dict = field(default_factory=dict)
+    given: dict = field(default_factory=dict)
+    """episode → every edge it was handed to (a late first copy is still welcome)."""
     results: dict = field(default_factory=dict)
     stale: list = field(default_factory=list)
 
@@ -241,6 +244,7 @@ class NetworkCollector:
             return {"type": "wait", "seconds": 0.05}
         ep = it.pending.popleft()
         it.assigned[ep] = (edge.edge_id, time.monotonic())
+        it.given.setdefault(ep, set()).add(edge.edge_id)
         return {"type": "assign", "version": it.version, "policy_hash": it.digest,
                 "beta": it.beta, "runtime": it.runtime, "episode_ids": [ep],
                 "episode_seeds": [it.resets[ep]], "action_seeds": [it.action_seeds[ep]]}
@@ -271,8 +275,13 @@ class NetworkCollector:
                 and isinstance(rets[0], (int, float)) and np.isfinite(rets[0])):
             raise ProtocolError("bad_field", "samples carry one episode: episode_ids, returns "
                                              "and lengths of one element matching the rows")
-        if it is not None and msg["version"] == it.version and not 0 <= eps[0] < len(it.resets):
-            raise ProtocolError("bad_field", f"episode id {eps[0]} out of range")
+        current = it is not None and msg["version"] == it.version
+        if current and edge.edge_id not in it.given.get(eps[0], ()):
+            raise ProtocolError("not_assigned", f"episode {eps[0]} of v{it.version} was not "
+                                                f"given to {edge.edge_id}")
+        policy_s = msg.get("policy_s", 0.0)
+        if isinstance(policy_s, (int, float)) and math.isfinite(policy_s) and policy_s >= 0:
+            self.stats["policy_transfer_s"] += float(policy_s)
         self.seen.add((edge.edge_id, seq))
         if it is None or msg["version"] != it.version:
             self.stats["stale"] += 1
@@ -297,6 +306,7 @@ class NetworkCollector:
             "bytes_in": self.stats["bytes_in"],
             "bytes_out": self.stats["bytes_out"],
             "policy_downloads": self.stats["policy_downloads"],
+            "policy_transfer_s": self.stats["policy_transfer_s"],
         }
         self.stats, self.rejected = Counter(), Counter()
         for e in self.edges.values():
