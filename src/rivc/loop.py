@@ -48,12 +48,16 @@ STREAM_EPISODES, STREAM_UPDATE = 1, 2
 # ------------------------------------------------------------------------------ the seam
 
 
+Runtime = SNN | FPNN | RSTDPNet
+"""What an edge can run: a converted SNN, R-STDP's SNN, or (FPNN-CVI only) the FPNN."""
+
+
 @dataclass(frozen=True)
 class PolicyArtifact:
     """A policy as the edge receives it: the runtime's data, its version, how to sample."""
 
     version: int
-    runtime: SNN | FPNN | RSTDPNet
+    runtime: Runtime
     """What the edge runs: the SNN θs (R-STDP's own SNN; FPNN-CVI: the FPNN itself)."""
     beta: float
     seed: int
@@ -100,9 +104,6 @@ def episode_seeds(policy_seed: int, n_episodes: int) -> tuple[list[int], list[in
     resets = rng.integers(0, 2**31 - 1, size=n_episodes).tolist()
     actions = rng.integers(0, 2**62, size=n_episodes).tolist()
     return resets, actions
-
-
-Runtime = SNN | FPNN | RSTDPNet
 
 
 class LocalCollector:
