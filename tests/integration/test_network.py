@@ -37,6 +37,20 @@ def edge(port, name, *extra):
                  "--edge-id", name, "--timeout", "2", "--give-up", "20", *extra)
 
 
+CAPS = {"env": "CartPole-v1", "horizon": 20, "obs_shape": [4], "obs_dtype": "float32",
+        "n_actions": 2, "runtimes": ["snn"]}
+
+
+def raw_client(ctx, port, edge_id):
+    """A bare DEALER that has said hello as ``edge_id`` (for ghosts and hostile peers)."""
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(f"tcp://127.0.0.1:{port}")
+    sock.send(encode({"type": "hello", "edge_id": edge_id, "capabilities": CAPS}))
+    assert sock.poll(60_000) and decode(sock.recv())["type"] == "welcome"
+    return sock
+
+
 def wait(proc, timeout=180):
     try:
         return proc.wait(timeout=timeout)
@@ -77,13 +91,7 @@ def test_an_edge_that_vanishes_mid_iteration(tmp_path):
     serve = start("serve", *TINY, "--iterations", 3, "--edges", 2, "--episode-timeout", 2,
                   "--bind", f"tcp://127.0.0.1:{port}", "--out", out)
     ctx = zmq.Context()
-    ghost = ctx.socket(zmq.DEALER)
-    ghost.setsockopt(zmq.LINGER, 0)
-    ghost.connect(f"tcp://127.0.0.1:{port}")
-    caps = {"env": "CartPole-v1", "horizon": 20, "obs_shape": [4], "obs_dtype": "float32",
-            "n_actions": 2, "runtimes": ["snn"]}
-    ghost.send(encode({"type": "hello", "edge_id": "ghost", "capabilities": caps}))
-    assert ghost.poll(30_000) and decode(ghost.recv())["type"] == "welcome"
+    ghost = raw_client(ctx, port, "ghost")
     victim = edge(port, "victim")
     good = edge(port, "good")
     reply = {"type": "wait"}
@@ -160,13 +168,7 @@ def learner_with_edge(tmp_path_factory):
     serve = start("serve", *TINY, "--iterations", 3, "--edges", 2, "--max-transitions", 50,
                   "--bind", f"tcp://127.0.0.1:{port}", "--out", out)
     ctx = zmq.Context()
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.connect(f"tcp://127.0.0.1:{port}")
-    caps = {"env": "CartPole-v1", "horizon": 20, "obs_shape": [4], "obs_dtype": "float32",
-            "n_actions": 2, "runtimes": []}
-    sock.send(encode({"type": "hello", "edge_id": "hostile", "capabilities": caps}))
-    assert sock.poll(60_000) and decode(sock.recv())["type"] == "welcome"
+    sock = raw_client(ctx, port, "hostile")
     good = edge(port, "good")
     yield sock, serve, out
     assert wait(serve) == 0  # ... and the well-behaved edge finished the run
