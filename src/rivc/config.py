@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 
 from rivc.algos.methods import METHODS as _METHODS
 from rivc.algos.rstdp import RSTDPConfig
+from rivc.nets import parse_convs
 from rivc.quant import FLOAT_BITS
 from rivc.snn.chips import PROFILES
 from rivc.snn.core import NEURONS
@@ -31,7 +32,12 @@ class TrainConfig:
     preset: str = _f("cartpole-quick", "name of the preset these values started from")
     env: str = _f("CartPole-v1", "gymnasium environment id")
     method: str = _f("rivc", f"training method, one of {METHODS}")
-    hidden: tuple[int, ...] = _f((256, 256), "hidden layer widths of the MLP")
+    hidden: tuple[int, ...] = _f((256, 256), "widths of the fully connected hidden layers")
+    convs: tuple[str, ...] = _f(("16x7s2", "32x5s2", "64x5s1", "64x3s1"),
+                                "convolutions for image tasks, each OUTxKERNELsSTRIDE "
+                                "(the paper's stack by default)")
+    reward_scale: float = _f(1.0, "rewards are multiplied by this in the targets (logged "
+                                  "rewards stay in the task's units)")
     bits: int = _f(4, "k: weight and activation bits, 1..32 (32 = float)")
     sigma: float = _f(1.0, "σ: maximum value of the quantized activation (> 0)")
     alpha: float = _f(0.99, "α: gap-increasing coefficient of CVI, in [0, 1]")
@@ -76,6 +82,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        d["convs"] = list(self.convs)
         return d
 
     @classmethod
@@ -85,8 +92,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys {unknown}; known: {sorted(known)}")
         d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for key in ("hidden", "convs"):
+            if key in d:
+                d[key] = tuple(d[key])
         if isinstance(d.get("rstdp"), dict):
             d["rstdp"] = RSTDPConfig(**d["rstdp"])
         return cls(**d)
@@ -124,6 +132,10 @@ def _validate(c: TrainConfig) -> None:
     _need(isinstance(c.hidden, tuple) and len(c.hidden) >= 1
           and all(_is_int(h) and h >= 1 for h in c.hidden),
           f"hidden must be one or more positive layer widths, got {c.hidden!r}")
+    _need(isinstance(c.convs, tuple), f"convs must be a tuple of OUTxKERNELsSTRIDE, got {c.convs!r}")
+    parse_convs(c.convs)
+    _need(_is_num(c.reward_scale) and c.reward_scale > 0,
+          f"reward_scale must be a finite number > 0, got {c.reward_scale!r}")
     _need(_is_num(c.norm_percentile) and 0 < c.norm_percentile <= 100,
           f"norm_percentile must be in (0, 100], got {c.norm_percentile!r}")
     _need(c.neuron in NEURONS, f"neuron must be one of {NEURONS}, got {c.neuron!r}")

@@ -46,9 +46,10 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, SNN | RSTDPNet, QNet | None]:
     if get_method(cfg.method).learner == "rstdp":
         return cfg, snn, None
     state = load_file(str(ckpt / "theta_f.safetensors"))
-    n_layers = len(cfg.hidden) + 1
-    qnet = build_net(cfg, (state["layers.0.weight"].shape[1],),
-                     state[f"layers.{n_layers - 1}.weight"].shape[0])
+    env = make_env(cfg.env, horizon=cfg.horizon)
+    space = env.observation_space
+    qnet = build_net(cfg, space.shape, int(env.action_space.n), str(np.dtype(space.dtype)))
+    env.close()
     qnet.load_state_dict(state)
     return cfg, snn, qnet
 

@@ -31,7 +31,7 @@ from rivc.config import TrainConfig
 from rivc.data.buffer import ReplayBuffer
 from rivc.data.rollout import Rollout, run_episodes
 from rivc.envs import make_env
-from rivc.nets import QNet, mlp
+from rivc.nets import QNet, cnn, mlp, parse_convs
 from rivc.snn import FPNN, SNN, agreement_rate, convert, default_timesteps, get_profile, normalize
 
 # ---------------------------------------------------------------------------------- seeding
@@ -112,9 +112,11 @@ class LocalCollector:
     def __init__(self, *, env_id: str, horizon: int, n_envs: int) -> None:
         self.envs = [make_env(env_id, horizon=horizon) for _ in range(n_envs)]
 
-    def spaces(self) -> tuple[tuple[int, ...], int]:
-        """(observation shape, number of actions), all the learner knows of the task."""
-        return self.envs[0].observation_space.shape, int(self.envs[0].action_space.n)
+    def spaces(self) -> tuple[tuple[int, ...], int, str]:
+        """(observation shape, number of actions, observation dtype): all the learner knows of
+        the task."""
+        space = self.envs[0].observation_space
+        return space.shape, int(self.envs[0].action_space.n), str(np.dtype(space.dtype))
 
     def collect(self, policy: PolicyArtifact, *, n_episodes: int) -> Rollout:
         resets, actions = episode_seeds(policy.seed, n_episodes)
@@ -143,13 +145,14 @@ def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
     for s in range(0, len(data["actions"]), chunk):
         sl = slice(s, s + chunk)
         p_next = qnet(data["next_obs"][sl])
+        rewards = data["rewards"][sl] * cfg.reward_scale
         if method.target == "dqn":
-            ys.append(dqn_targets(p_next=p_next, rewards=data["rewards"][sl],
+            ys.append(dqn_targets(p_next=p_next, rewards=rewards,
                                   terminated=data["terminated"][sl], gamma=cfg.gamma))
             continue
         ys.append(cvi_targets(
             p_next=p_next, p_now=qnet(data["obs"][sl]),
-            actions=data["actions"][sl], rewards=data["rewards"][sl],
+            actions=data["actions"][sl], rewards=rewards,
             terminated=data["terminated"][sl], alpha=alpha, beta=cfg.beta, gamma=cfg.gamma,
         ))
     return torch.cat(ys)
@@ -190,13 +193,28 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
     return float(total) / max(steps, 1), steps
 
 
-def build_net(cfg: TrainConfig, obs_shape: tuple[int, ...], n_actions: int) -> QNet:
-    """The network the config's method trains: a k-bit QNN, or fp32 (k = 32)."""
+def input_scale(obs_dtype: str) -> float:
+    """1/255 for uint8 camera frames (the first layer reads intensities in [0, 1]), else 1."""
+    return 1.0 / 255.0 if np.dtype(obs_dtype) == np.uint8 else 1.0
+
+
+def build_net(cfg: TrainConfig, obs_shape: tuple[int, ...], n_actions: int,
+              obs_dtype: str = "float32") -> QNet:
+    """The network the config's method trains: a k-bit QNN, or fp32 (k = 32).
+
+    Flat observations get the MLP (``cfg.hidden``), images ``[C, H, W]`` the CNN
+    (``cfg.convs``, then ``cfg.hidden``).
+    """
     method = get_method(cfg.method)
-    if len(obs_shape) != 1:
-        raise ValueError(f"the MLP needs flat observations, got shape {obs_shape}")
-    return mlp(obs_shape[0], cfg.hidden, n_actions, bits=cfg.bits if method.quantized else 32,
-               sigma=cfg.sigma, activation=method.activation)
+    kw = dict(bits=cfg.bits if method.quantized else 32, sigma=cfg.sigma,
+              activation=method.activation, input_scale=input_scale(obs_dtype),
+              input_bias=method.input_bias)
+    if len(obs_shape) == 1:
+        return mlp(obs_shape[0], cfg.hidden, n_actions, **kw)
+    if len(obs_shape) == 3:
+        return cnn(tuple(obs_shape), n_actions, convs=parse_convs(cfg.convs),
+                   hidden=cfg.hidden, **kw)
+    raise ValueError(f"observations must be flat [D] or images [C, H, W], got shape {obs_shape}")
 
 
 def chip_timesteps(cfg: TrainConfig) -> int:
@@ -214,15 +232,18 @@ def chip_timesteps(cfg: TrainConfig) -> int:
 class Learner:
     """The server side: θf, its optimizer, the replay D, conversion and the update."""
 
-    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int) -> None:
+    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int,
+                 obs_dtype: str = "float32") -> None:
         self.cfg = cfg
         self.method: Method = get_method(cfg.method)
         torch.manual_seed(derive_seed(cfg.seed, 0))
         self.obs_shape = tuple(obs_shape)
-        self.qnet = build_net(cfg, obs_shape, n_actions)
+        self.obs_dtype = str(np.dtype(obs_dtype))
+        self.qnet = build_net(cfg, obs_shape, n_actions, self.obs_dtype)
         self.qnet.to(cfg.device)
         self.opt = torch.optim.Adam(self.qnet.parameters(), lr=cfg.lr, fused=True)
-        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape,
+                                   obs_dtype=self.obs_dtype)
 
     def snn(self) -> SNN:
         """θs = convert(Q(θf)), or the normalized fp32 net on D's states (DRL2SNN, FPNN-CVI)."""
@@ -239,6 +260,8 @@ class Learner:
         if len(self.buffer):
             return self.buffer.tensors()["obs"]
         gen = torch.Generator().manual_seed(derive_seed(self.cfg.seed, 0, 3))
+        if np.dtype(self.obs_dtype) == np.uint8:
+            return torch.randint(0, 256, (256, *self.obs_shape), generator=gen).float()
         return torch.randn(256, *self.obs_shape, generator=gen)
 
     def policy(self, version: int) -> tuple[PolicyArtifact, SNN]:
@@ -275,7 +298,8 @@ class RSTDPLearner:
     uses only the transitions of the policy version just collected (the rule is on-policy).
     """
 
-    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int) -> None:
+    def __init__(self, cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int,
+                 obs_dtype: str = "float32") -> None:
         self.cfg = cfg
         self.method = get_method(cfg.method)
         rc = cfg.rstdp
@@ -288,7 +312,8 @@ class RSTDPLearner:
                             encoding="grf" if flat else "rate", centers=rc.centers,
                             radius=rc.radius, timesteps=chip_timesteps(cfg),
                             threshold=rc.threshold, neuron=cfg.neuron)
-        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape,
+                                   obs_dtype=np.dtype(obs_dtype))
         self.opt = None
         self.row_sums = self.net.weight.sum(1) if rc.scaling else None
 
@@ -326,11 +351,11 @@ class RSTDPLearner:
         self.net = dataclasses.replace(self.net, weight=state["weight"])
 
 
-def make_learner(cfg: TrainConfig, *, obs_shape: tuple[int, ...],
-                 n_actions: int) -> Learner | RSTDPLearner:
+def make_learner(cfg: TrainConfig, *, obs_shape: tuple[int, ...], n_actions: int,
+                 obs_dtype: str = "float32") -> Learner | RSTDPLearner:
     """The learner the config's method needs."""
     cls = RSTDPLearner if get_method(cfg.method).learner == "rstdp" else Learner
-    return cls(cfg, obs_shape=obs_shape, n_actions=n_actions)
+    return cls(cfg, obs_shape=obs_shape, n_actions=n_actions, obs_dtype=obs_dtype)
 
 
 def _cpu_copy(qnet: QNet) -> QNet:

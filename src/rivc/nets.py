@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from rivc.quant import QConv2d, QLinear, check_bits, relu_q
+from rivc.quant import QConv2d, QLinear, check_bits, prepare_input, relu_q
 
 ACTIVATIONS = ("relu_q", "relu")
 """``relu_q``: ReLU^q of SPEC §2 (σ·clip for k = 32); ``relu``: plain max(0, x) (fp32 baselines)."""
@@ -21,6 +21,11 @@ class QNet(nn.Module):
 
     ``parameters()`` are exactly the fp32 weights θf, layer by layer. Convolutions come first;
     their output is flattened before the first fully connected layer.
+
+    The first layer reads ``prepare_input(x, scale=input_scale, constant=input_bias)``:
+    observations times ``input_scale`` (1/255 for uint8 frames) and, with ``input_bias``, one
+    more input fixed at 1 (a first-layer bias as an input neuron; see
+    :func:`rivc.quant.append_constant_input`).
     """
 
     def __init__(
@@ -30,6 +35,8 @@ class QNet(nn.Module):
         bits: int,
         sigma: float = 1.0,
         activation: str = "relu_q",
+        input_scale: float = 1.0,
+        input_bias: bool = False,
     ) -> None:
         super().__init__()
         if not layers:
@@ -41,6 +48,10 @@ class QNet(nn.Module):
         self.bits = bits
         self.sigma = float(sigma)
         self.activation = activation
+        if not (isinstance(input_scale, (int, float)) and input_scale > 0):
+            raise ValueError(f"input_scale must be > 0, got {input_scale!r}")
+        self.input_scale = float(input_scale)
+        self.input_bias = bool(input_bias)
 
     def act(self, z: Tensor) -> Tensor:
         """The hidden-layer activation applied to a pre-activation ``z``."""
@@ -59,6 +70,7 @@ class QNet(nn.Module):
     ) -> list[Tensor]:
         """Every layer's pre-activation ``Q(W_l)·x_{l−1}``; the last one is P."""
         zs = []
+        x = prepare_input(x, scale=self.input_scale, constant=self.input_bias)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             if isinstance(layer, QLinear) and x.dim() > 2:
@@ -78,17 +90,88 @@ def mlp(
     bits: int,
     sigma: float = 1.0,
     activation: str = "relu_q",
+    input_scale: float = 1.0,
+    input_bias: bool = False,
 ) -> QNet:
     """The bias-free quantized MLP ``in_dim → hidden... → n_actions``.
 
     CartPole in the paper: 4 → 256 → 256 → 2. See :func:`equal_output_rows` for the output
-    layer's initialization.
+    layer's initialization. ``input_bias`` adds a constant input (first layer ``in_dim + 1``).
     """
-    dims = [in_dim, *hidden, n_actions]
+    dims = [in_dim + int(bool(input_bias)), *hidden, n_actions]
     layers = [
         QLinear(in_features=i, out_features=o, bits=bits) for i, o in zip(dims[:-1], dims[1:])
     ]
-    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation))
+    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
+                                  input_scale=input_scale, input_bias=input_bias))
+
+
+PAPER_CONVS: tuple[tuple[int, int, int], ...] = ((16, 7, 2), (32, 5, 2), (64, 5, 1), (64, 3, 1))
+"""The paper's convolution stack (SPEC §6) as ``(out_channels, kernel, stride)``; FC 256, 256."""
+
+
+def parse_convs(specs: tuple[str, ...] | list[str]) -> tuple[tuple[int, int, int], ...]:
+    """``("16x7s2", ...)`` → ``((16, 7, 2), ...)``: out channels, kernel, stride."""
+    import re
+
+    out = []
+    for spec in specs:
+        m = re.fullmatch(r"(\d+)x(\d+)s(\d+)", str(spec).strip())
+        if not m or min(int(g) for g in m.groups()) < 1:
+            raise ValueError(f"convolution {spec!r} is not OUTxKERNELsSTRIDE with positive "
+                             "integers, e.g. 16x7s2")
+        out.append(tuple(int(g) for g in m.groups()))
+    if not out:
+        raise ValueError("convs needs at least one convolution, e.g. 16x7s2")
+    return tuple(out)
+
+
+def conv_output_hw(hw: tuple[int, int], convs: tuple[tuple[int, int, int], ...]) -> tuple[int, int]:
+    """Spatial size after the (unpadded) convolutions ``convs``; errors if it shrinks below 1."""
+    h, w = hw
+    for i, (_, k, s) in enumerate(convs):
+        h, w = (h - k) // s + 1, (w - k) // s + 1
+        if h < 1 or w < 1:
+            raise ValueError(f"convolution {i} (kernel {k}, stride {s}) leaves no pixels of a "
+                             f"{hw[0]}x{hw[1]} input")
+    return h, w
+
+
+def cnn(
+    obs_shape: tuple[int, int, int],
+    n_actions: int,
+    *,
+    convs: tuple[tuple[int, int, int], ...] = PAPER_CONVS,
+    hidden: tuple[int, ...] = (256, 256),
+    bits: int,
+    sigma: float = 1.0,
+    activation: str = "relu_q",
+    input_scale: float = 1.0,
+    input_bias: bool = False,
+) -> QNet:
+    """The bias-free quantized CNN for image observations ``[C, H, W]``.
+
+    ``convs`` are ``(out_channels, kernel, stride)``, unpadded, ReLU^q after each; then the fully
+    connected ``hidden`` layers and the linear output. The paper's visual-servo network
+    (SPEC §6) is the default: Conv(3,16,7,2) → Conv(16,32,5,2) → Conv(32,64,5,1) →
+    Conv(64,64,3,1) → FC 256 → FC 256 → FC A; on 84×84 that is 39², 18², 14², 12² pixels.
+    """
+    if len(obs_shape) != 3:
+        raise ValueError(f"the CNN needs [C, H, W] observations, got shape {tuple(obs_shape)}")
+    if not convs:
+        raise ValueError("the CNN needs at least one convolution")
+    c = obs_shape[0] + int(bool(input_bias))
+    layers: list[QLinear | QConv2d] = []
+    for out, k, s in convs:
+        layers.append(QConv2d(in_channels=c, out_channels=out, kernel_size=k, stride=s,
+                              bits=bits))
+        c = out
+    h, w = conv_output_hw(tuple(obs_shape[1:]), convs)
+    dims = [c * h * w, *hidden, n_actions]
+    layers += [QLinear(in_features=i, out_features=o, bits=bits)
+               for i, o in zip(dims[:-1], dims[1:])]
+    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
+                                  input_scale=input_scale, input_bias=input_bias))
 
 
 @torch.no_grad()

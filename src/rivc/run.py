@@ -179,8 +179,8 @@ def _collector_for(cfg: TrainConfig) -> LocalCollector:
 
 
 def _learner_for(cfg: TrainConfig, collector) -> Learner | RSTDPLearner:
-    obs_shape, n_actions = collector.spaces()
-    return make_learner(cfg, obs_shape=obs_shape, n_actions=n_actions)
+    obs_shape, n_actions, obs_dtype = collector.spaces()
+    return make_learner(cfg, obs_shape=obs_shape, n_actions=n_actions, obs_dtype=obs_dtype)
 
 
 def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,

@@ -32,11 +32,32 @@ def test_what_is_trained(method, bits, activation):
     x = torch.randn(8, 4)
     w = [p.detach() for p in net.parameters()]
     if bits == FLOAT_BITS:  # not quantized: the forward pass is the plain fp32 math
-        h = torch.relu(x @ w[0].T) if activation == "relu" else (x @ w[0].T).clamp(0, 1)
+        x1 = torch.cat([x, torch.ones(8, 1)], 1) if method == "fpnn-cvi" else x  # bias input
+        h = torch.relu(x1 @ w[0].T) if activation == "relu" else (x @ w[0].T).clamp(0, 1)
         h = torch.relu(h @ w[1].T) if activation == "relu" else (h @ w[1].T).clamp(0, 1)
         torch.testing.assert_close(net(x), h @ w[2].T, rtol=0, atol=1e-6)
     else:
         assert not torch.allclose(net(x), torch.relu(torch.relu(x @ w[0].T) @ w[1].T) @ w[2].T)
+    assert w[0].shape[1] == (5 if method == "fpnn-cvi" else 4)  # only FPNN-CVI has a bias
+
+
+def test_fpnn_cvi_bias_breaks_homogeneity_and_reaches_runtime_and_snn():
+    """A bias-free ReLU net is positively homogeneous, P(c·s) = c·P(s) (so P(0) = 0); the
+    constant input of FPNN-CVI breaks that, and the FPNN runtime and the normalized SNN read
+    the same constant input (the runtime is the net's math exactly)."""
+    plain = learner("drl2snn").qnet
+    biased = learner("fpnn-cvi").qnet
+    with torch.no_grad():
+        for w in (plain.layers[-1].weight, biased.layers[-1].weight):
+            w.normal_()  # rows no longer equal, so P is not the same for every action
+        s = torch.randn(16, 4)
+        torch.testing.assert_close(plain(3.0 * s), 3.0 * plain(s), rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(biased(3.0 * s), 3.0 * biased(s), rtol=1e-3, atol=1e-3)
+        torch.testing.assert_close(FPNN.from_net(biased)(s), biased(s), rtol=0, atol=0)
+        snn = normalize(biased, s, timesteps=15)
+        assert snn.input_bias and snn.layers[0].weight.shape[1] == 5
+        assert SNN.from_bytes(snn.to_bytes()).input_bias
+        assert FPNN.from_bytes(FPNN.from_net(biased).to_bytes()).input_bias
 
 
 # D holds one transition (s0, a=0, r=1, s1); the expected target is written out from the

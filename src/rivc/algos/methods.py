@@ -9,8 +9,10 @@ samples*; the loop, the SNN simulator and the outputs are the same for all of th
 | rivc-no-gio    | k-bit QNN  | ReLU^q         | CVI, α = 0   | QNN grid mapping    | SNN     |
 | rivc-no-quant  | fp32       | σ·clip(x,0,1)  | CVI, α       | float weights       | SNN     |
 | drl2snn        | fp32       | ReLU           | DQN max      | max-act. normalized | SNN     |
-| fpnn-cvi       | fp32       | ReLU           | CVI, α       | max-act. normalized | FPNN    |
+| fpnn-cvi       | fp32 + b₁  | ReLU           | CVI, α       | max-act. normalized | FPNN    |
 | r-stdp         | SNN itself | IF             | R-STDP       | none                | SNN     |
+
+b₁: FPNN-CVI's first layer has a bias, as a constant input (see ``Method.input_bias``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,13 @@ class Method:
     description: str
     learner: str = "gradient"
     """``gradient`` (backpropagation on θf) or ``rstdp`` (the SNN's weights, no backprop)."""
+    input_bias: bool = False
+    """The network reads one more input fixed at 1, i.e. its first layer has a bias
+    (:func:`rivc.quant.append_constant_input`; converts to the SNN exactly). Only FPNN-CVI,
+    the ordinary-network upper bound: a bias-free plain-ReLU net is positively homogeneous,
+    ``P(c·s) = c·P(s)`` for c > 0, so it cannot give the upright CartPole states near s = 0
+    a value of ~30 and the states at the failure bounds ~1; with ReLU^q's clip (and the
+    quantized methods) the saturation breaks the homogeneity, with plain ReLU nothing does."""
 
 
 METHODS: dict[str, Method] = {
@@ -51,7 +60,8 @@ METHODS: dict[str, Method] = {
         Method("drl2snn", False, "relu", "dqn", True, "normalize", "snn",
                "DRL2SNN: fp32 ReLU DQN, max-activation normalized SNN every iteration"),
         Method("fpnn-cvi", False, "relu", "cvi", True, "normalize", "fpnn",
-               "FPNN-CVI (upper bound): fp32 CVI, the FPNN itself samples"),
+               "FPNN-CVI (upper bound): fp32 CVI with a first-layer bias, the FPNN samples",
+               input_bias=True),
         Method("r-stdp", False, "none", "rstdp", False, "none", "snn",
                "R-STDP: the SNN trained directly by reward-modulated STDP (rivc.algos.rstdp)",
                learner="rstdp"),

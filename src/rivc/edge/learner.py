@@ -137,10 +137,10 @@ class NetworkCollector:
             self._serve_once(200)
         return self.spec
 
-    def spaces(self) -> tuple[tuple[int, ...], int]:
+    def spaces(self) -> tuple[tuple[int, ...], int, str]:
         """The task's spaces, as the first edge reported them (waits for one edge)."""
         spec = self.spec or self.wait_for_edges(1)
-        return spec.obs_shape, spec.n_actions
+        return spec.obs_shape, spec.n_actions, spec.obs_dtype
 
     def collect(self, policy, *, n_episodes: int) -> Rollout:
         from rivc.loop import episode_seeds

@@ -68,6 +68,8 @@ def convert(
         neuron=neuron,
         timesteps=timesteps if timesteps is not None else default_timesteps(act_bits),
         profile=chip.name,
+        input_scale=qnet.input_scale,
+        input_bias=qnet.input_bias,
         meta={"qnn_bits": qnet.bits},
     )
 

@@ -4,7 +4,8 @@ An :class:`SNN` is plain data: per layer the weights on the chip's integer grid,
 and the network-wide σ, neuron variant and timesteps. Thresholds and scales are derived, not
 stored, so they cannot disagree with the weights:
 
-- Layer 1 receives the observation ``x`` as a constant current every step,
+- Layer 1 receives the observation ``x`` (times ``input_scale``, and with a constant 1 appended
+  when ``input_bias``) as a constant current every step,
   ``c = (W_1/n_1)·x`` in QNN units, and fires against ``ϑ_1 = 1``.
 - Layer l ≥ 2 is simulated in its grid's integer units: current ``σ·W_l·s_{l−1}(t)`` with the
   integer weights ``W_l = n_l·Q(W_l)``, threshold ``ϑ_l = n_l`` (1 in QNN units).
@@ -83,6 +84,10 @@ class SNN:
     neuron: str
     timesteps: int
     profile: str = "ideal"
+    input_scale: float = 1.0
+    """The observation is multiplied by this before layer 1 (1/255 for uint8 frames)."""
+    input_bias: bool = False
+    """Layer 1 reads one more input fixed at 1 (a first-layer bias as an input neuron)."""
     meta: dict = field(default_factory=dict, compare=False)
     """Free-form JSON-able facts (bits of the QNN, observation shape, ...)."""
 
@@ -94,6 +99,8 @@ class SNN:
             raise ValueError(f"timesteps must be a positive integer, got {self.timesteps!r}")
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma!r}")
+        if not self.input_scale > 0:
+            raise ValueError(f"input_scale must be > 0, got {self.input_scale!r}")
 
     @property
     def n_actions(self) -> int:
@@ -134,6 +141,8 @@ class SNN:
             "neuron": self.neuron,
             "timesteps": self.timesteps,
             "profile": self.profile,
+            "input_scale": self.input_scale,
+            "input_bias": self.input_bias,
             "meta": self.meta,
         }
         return tensors, spec
@@ -172,6 +181,8 @@ class SNN:
             neuron=spec["neuron"],
             timesteps=int(spec["timesteps"]),
             profile=spec["profile"],
+            input_scale=float(spec.get("input_scale", 1.0)),
+            input_bias=bool(spec.get("input_bias", False)),
             meta=spec.get("meta", {}),
         )
 

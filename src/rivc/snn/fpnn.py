@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rivc.nets import QNet
-from rivc.quant import QConv2d
+from rivc.quant import QConv2d, prepare_input
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,8 @@ class FPNN:
     strides: tuple[int, ...]
     activation: str
     sigma: float = 1.0
+    input_scale: float = 1.0
+    input_bias: bool = False
 
     @classmethod
     def from_net(cls, net: QNet) -> FPNN:
@@ -34,6 +36,8 @@ class FPNN:
             strides=tuple(getattr(la, "stride", 1) for la in net.layers),
             activation=net.activation,
             sigma=net.sigma,
+            input_scale=net.input_scale,
+            input_bias=net.input_bias,
         )
 
     def to_bytes(self) -> bytes:
@@ -43,7 +47,8 @@ class FPNN:
         from safetensors.torch import save
 
         spec = {"kinds": list(self.kinds), "strides": list(self.strides),
-                "activation": self.activation, "sigma": self.sigma}
+                "activation": self.activation, "sigma": self.sigma,
+                "input_scale": self.input_scale, "input_bias": self.input_bias}
         return save({f"layers.{i}.weight": w.contiguous() for i, w in enumerate(self.weights)},
                     metadata={"format": "rivc-fpnn", "format_version": "1",
                               "fpnn": json.dumps(spec, sort_keys=True)})
@@ -63,11 +68,13 @@ class FPNN:
         tensors = load(data)
         return cls(weights=tuple(tensors[f"layers.{i}.weight"] for i in range(len(spec["kinds"]))),
                    kinds=tuple(spec["kinds"]), strides=tuple(spec["strides"]),
-                   activation=spec["activation"], sigma=float(spec["sigma"]))
+                   activation=spec["activation"], sigma=float(spec["sigma"]),
+                   input_scale=float(spec.get("input_scale", 1.0)),
+                   input_bias=bool(spec.get("input_bias", False)))
 
     @torch.no_grad()
     def __call__(self, obs: Tensor) -> Tensor:
-        x = torch.as_tensor(obs, dtype=torch.float32)
+        x = prepare_input(torch.as_tensor(obs), scale=self.input_scale, constant=self.input_bias)
         last = len(self.weights) - 1
         for i, (w, kind, stride) in enumerate(zip(self.weights, self.kinds, self.strides)):
             if kind == "conv":

@@ -57,5 +57,6 @@ def normalize(net: QNet, states: Tensor, *, neuron: str = "rate-exact", timestep
             layers.append(SNNLayer("linear", w, 1))
         prev = lams[i] if i < len(lams) else prev
     return SNN(layers=tuple(layers), sigma=1.0, neuron=neuron, timesteps=timesteps,
-               profile="ideal", meta={"normalization": "max-activation",
+               profile="ideal", input_scale=net.input_scale, input_bias=net.input_bias,
+               meta={"normalization": "max-activation",
                                       "percentile": percentile, "lambdas": lams})

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rivc.quant import prepare_input
 from rivc.snn.core import SNN, SNNLayer
 
 _EXACT_F32 = 2**22
@@ -102,7 +103,7 @@ def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
 
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
-    x = torch.as_tensor(obs, dtype=torch.float32)
+    x = prepare_input(torch.as_tensor(obs), scale=snn.input_scale, constant=snn.input_bias)
     T = snn.timesteps
     first = snn.layers[0]
     c = _apply(first, x, first.weight / first.grid)
