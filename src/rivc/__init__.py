@@ -6,3 +6,5 @@ See ``SPEC.md`` (the method pinned down) and the README for the data flow. Modul
 """
 
 __version__ = "0.1.0"
+
+from rivc import envs as _envs  # noqa: E402,F401  (registers VisualServo-v0 and PanTilt-v0)

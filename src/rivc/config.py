@@ -153,6 +153,23 @@ PRESETS: dict[str, dict] = {
     # larger replay (U = 10000) so that failures stay in D once episodes reach T, Adam 2e-3.
     "cartpole-quick": dict(preset="cartpole-quick", batch_size=32, epochs=20, iterations=25,
                            episodes=10, horizon=100, buffer_size=10_000, lr=2e-3),
+    # Image tasks (SPEC §6). Rewards are pixels; reward_scale = 1/42 (half a frame) keeps the
+    # values within what a bias-free 4-bit QNN with σ = 1 can output. The paper presets use the
+    # paper's CNN and Table 2 (C = 1000: a GPU); the quick ones a small CNN (docs/presets.md).
+    "visual-servo-paper": dict(preset="visual-servo-paper", env="VisualServo-v0", horizon=50,
+                               batch_size=32, epochs=1000, iterations=50, episodes=10,
+                               reward_scale=1 / 42),
+    "pan-tilt-paper": dict(preset="pan-tilt-paper", env="PanTilt-v0", horizon=30,
+                           batch_size=32, epochs=1000, iterations=30, episodes=10,
+                           reward_scale=1 / 42),
+    "visual-servo-quick": dict(preset="visual-servo-quick", env="VisualServo-v0", horizon=50,
+                               convs=("8x8s4", "16x4s2"), hidden=(64,), batch_size=32,
+                               epochs=10, iterations=20, episodes=10, buffer_size=2500,
+                               lr=1e-3, reward_scale=1 / 42),
+    "pan-tilt-quick": dict(preset="pan-tilt-quick", env="PanTilt-v0", horizon=30,
+                           convs=("8x8s4", "16x4s2"), hidden=(64,), batch_size=32,
+                           epochs=10, iterations=20, episodes=10, buffer_size=1500,
+                           lr=1e-3, reward_scale=1 / 42),
     # For tests: a few seconds.
     "tiny": dict(preset="tiny", hidden=(32, 32), batch_size=32, epochs=2, iterations=2,
                  episodes=2, horizon=20),
