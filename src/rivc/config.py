@@ -132,7 +132,8 @@ def _validate(c: TrainConfig) -> None:
     _need(isinstance(c.hidden, tuple) and len(c.hidden) >= 1
           and all(_is_int(h) and h >= 1 for h in c.hidden),
           f"hidden must be one or more positive layer widths, got {c.hidden!r}")
-    _need(isinstance(c.convs, tuple), f"convs must be a tuple of OUTxKERNELsSTRIDE, got {c.convs!r}")
+    _need(isinstance(c.convs, tuple),
+          f"convs must be a tuple of OUTxKERNELsSTRIDE, got {c.convs!r}")
     parse_convs(c.convs)
     _need(_is_num(c.reward_scale) and c.reward_scale > 0,
           f"reward_scale must be a finite number > 0, got {c.reward_scale!r}")

@@ -67,7 +67,8 @@ class VisualServoEnv(gym.Env):
         _check(ball_radius > 0, f"ball_radius must be > 0, got {ball_radius!r}")
         _check(ball_period > 0, f"ball_period must be > 0, got {ball_period!r}")
         _check(0 <= ball_amplitude <= field_width / 2 - ball_radius,
-               f"ball_amplitude must be in [0, field_width/2 − ball_radius], got {ball_amplitude!r}")
+               f"ball_amplitude must be in [0, field_width/2 − ball_radius], "
+               f"got {ball_amplitude!r}")
         for name, v in (("background", background), ("ball_intensity", ball_intensity)):
             _check(isinstance(v, int) and 0 <= v <= 255, f"{name} must be in 0..255, got {v!r}")
         _check(isinstance(frames, int) and frames >= 1, f"frames must be >= 1, got {frames!r}")
