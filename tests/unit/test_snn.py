@@ -158,3 +158,97 @@ def test_bad_arguments():
     relu_net = mlp(4, (8,), 2, bits=32, activation="relu")
     with pytest.raises(ValueError, match="normalization"):
         convert(relu_net)
+
+
+def visual_servo_states(n=64, seed=0):
+    """Real observations of VisualServo-v0 under random moves (uint8 [n, 3, 84, 84])."""
+    import numpy as np
+
+    from rivc.envs.visual_servo import VisualServoEnv
+
+    env = VisualServoEnv(agent_offset=-30)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset()
+    out = []
+    for _ in range(n):
+        obs, *_ = env.step(int(rng.integers(7)))
+        out.append(obs)
+    return torch.as_tensor(np.stack(out))
+
+
+@pytest.mark.parametrize("bits,input_bias", [(2, False), (4, False), (4, True), (8, False)])
+def test_rate_exact_counts_equal_qnn_levels_single_conv_layer(bits, input_bias):
+    """One convolution on uint8 frames (scaled by 1/255, optionally with a constant channel):
+    the spike count of every neuron is its QNN activation level, exactly."""
+    from rivc.nets import cnn
+
+    torch.manual_seed(bits)
+    net = cnn((3, 84, 84), 7, convs=((8, 7, 2),), hidden=(), bits=bits, input_scale=1 / 255,
+              input_bias=input_bias)
+    with torch.no_grad():
+        net.layers[0].weight.mul_(8.0)  # larger currents: every level 0..n is reached
+    x = visual_servo_states(16)
+    snn = convert(net, neuron="rate-exact")
+    assert snn.input_bias == input_bias and snn.layers[0].kind == "conv"
+    (counts,) = snn.spike_counts(x)
+    levels = activation_levels(net.pre_activations(x)[0], bits)
+    assert counts.shape == (16, 8, 39, 39)
+    # the test covers the whole range: 0 and the top level, and most levels between
+    assert levels.min() == 0 and levels.max() == 2**bits - 1
+    assert len(levels.unique()) >= min(2**bits, 150)
+    torch.testing.assert_close(counts, levels, rtol=0, atol=0)
+    round_trip = SNN.from_bytes(snn.to_bytes())
+    torch.testing.assert_close(round_trip.spike_counts(x)[0], levels, rtol=0, atol=0)
+
+
+def diverse_visual_servo_states(n=64, seed=0):
+    """Frames from many start offsets and ball phases (uint8 [n, 3, 84, 84])."""
+    import numpy as np
+
+    from rivc.envs.visual_servo import VisualServoEnv
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        env = VisualServoEnv(agent_offset=int(rng.integers(-45, 46)),
+                             ball_phase=float(rng.uniform(0, 2 * np.pi)))
+        obs, _ = env.reset()
+        for _ in range(3):
+            obs, *_ = env.step(int(rng.integers(7)))
+        out.append(obs)
+    return torch.as_tensor(np.stack(out))
+
+
+def test_cnn_snn_keeps_the_qnn_argmax_on_most_states():
+    """The quick presets' CNN (Conv 8x8/4, Conv 4x4/2, FC 64, 4-bit) with random output layers:
+    the argmax of P before and after conversion agrees on most of 64 varied frames, on average
+    over 8 random networks (measured 0.85; each conversion layer after the first adds
+    spike-timing error, so the untrained paper CNN — 6 such layers — averages 0.62, and
+    trained RIVC networks, whose gaps the GIO widens, are what the paper's >80% is about)."""
+    import numpy as np
+
+    from rivc.nets import cnn, parse_convs
+
+    x = diverse_visual_servo_states(64)
+    rates = []
+    for seed in range(8):
+        torch.manual_seed(seed)
+        net = cnn((3, 84, 84), 7, convs=parse_convs(("8x8s4", "16x4s2")), hidden=(64,), bits=4,
+                  input_scale=1 / 255)
+        with torch.no_grad():
+            net.layers[-1].weight.normal_()
+        rates.append(agreement_rate(net, convert(net), x))
+    assert np.mean(rates) >= 0.75, rates
+
+
+def test_paper_cnn_layout():
+    from rivc.nets import cnn
+
+    net = cnn((3, 84, 84), 7, bits=4, input_scale=1 / 255)
+    assert [tuple(la.weight.shape) for la in net.layers] == [
+        (16, 3, 7, 7), (32, 16, 5, 5), (64, 32, 5, 5), (64, 64, 3, 3), (256, 64 * 12 * 12),
+        (256, 256), (7, 256)]
+    assert [getattr(la, "stride", None) for la in net.layers[:4]] == [2, 2, 1, 1]
+    snn = convert(net)
+    assert [la.kind for la in snn.layers] == ["conv"] * 4 + ["linear"] * 3
+    assert snn.timesteps == 15 and snn.input_scale == 1 / 255
