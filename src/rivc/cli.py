@@ -91,6 +91,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take argmax actions instead of sampling softmax(β·P)")
     e.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
+    r = sub.add_parser("render", help="play one episode of a saved SNN policy into a GIF",
+                       description="One episode of the run's SNN policy as an animated GIF "
+                                   "(camera frame, ball, reward per step) and a plot of the "
+                                   "target and camera trajectories (PanTilt: the paper's "
+                                   "Fig. 12).")
+    r.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
+    r.add_argument("--out", type=Path, default=None,
+                   help="GIF to write [default: RUN_DIR/episode.gif]")
+    r.add_argument("--plot", type=Path, default=None,
+                   help="trajectory plot [default: OUT with _trajectory.png]")
+    r.add_argument("--seed", type=int, default=0, help="episode seed [default: 0]")
+    r.add_argument("--greedy", action="store_true",
+                   help="take argmax actions instead of sampling softmax(β·P)")
+    r.add_argument("--fps", type=float, default=8.0, help="GIF frames per second [default: 8]")
+
     sv = sub.add_parser("serve", help="the learner, serving edges over the network (ZeroMQ)",
                         description="Algorithm 1 with the samples collected by `rivc edge` "
                                     "processes. Options as for `rivc train`.")
@@ -181,6 +196,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from rivc.render import render
+
+    if not args.fps > 0:
+        raise ValueError(f"--fps must be > 0, got {args.fps}")
+    out = args.out or Path(args.run_dir) / "episode.gif"
+    res = render(args.run_dir, out, seed=args.seed, greedy=args.greedy, plot=args.plot,
+                 fps=args.fps)
+    print(f"{res['steps']} steps, return {res['return']:.1f}: {res['gif']}"
+          + (f", {res['plot']}" if res["plot"] else ""))
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from rivc.evaluate import evaluate
 
@@ -199,6 +227,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if res["agreement"] is not None:
         print(f"agreement (argmax QNN == SNN on {res['states']} SNN states): "
               f"{res['agreement']:.3f}")
+    for name, r in res.get("reference", {}).items():
+        print(f"reference, {name} policy: reward {r['mean']:.1f} ± {r['std']:.1f}")
     return 0
 
 
@@ -271,7 +301,8 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "compare": _cmd_compare,
+_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "render": _cmd_render,
+             "compare": _cmd_compare,
              "serve": _cmd_serve, "edge": _cmd_edge, "keys": _cmd_keys}
 
 

@@ -14,6 +14,7 @@ from rivc.algos.rstdp import RSTDPNet
 from rivc.config import TrainConfig
 from rivc.data.rollout import run_episodes
 from rivc.envs import make_env
+from rivc.envs.baselines import STILL_ACTION, reference_returns
 from rivc.loop import SoftmaxPolicy, build_net, derive_seed
 from rivc.nets import QNet
 from rivc.run import CONFIG, POLICY, latest_checkpoint
@@ -80,4 +81,7 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
     out["states"] = len(states)
     out["agreement"] = (None if qnet is None
                         else agreement_rate(qnet, snn, torch.as_tensor(states)))
+    if cfg.env in STILL_ACTION:  # image tasks: what random moves and standing still score
+        out["reference"] = reference_returns(cfg.env, horizon=cfg.horizon, episodes=episodes,
+                                             seed=seed)
     return out

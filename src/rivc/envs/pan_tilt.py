@@ -165,8 +165,9 @@ class PanTiltEnv(gym.Env):
 
     def _info(self) -> dict:
         az, el = self.ball_angles(self.t)
-        return {"t": self.t, "pan": self.pan, "tilt": self.tilt, "ball_az": az, "ball_el": el,
-                "ball_px": self.ball_pixel(), "distance_px": self.distance_px()}
+        return {"t": self.t, "time_s": self.t * self.dt, "pan": self.pan, "tilt": self.tilt,
+                "ball_az": az, "ball_el": el, "ball_px": self.ball_pixel(),
+                "distance_px": self.distance_px()}
 
     # -- gymnasium ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

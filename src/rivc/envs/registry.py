@@ -19,7 +19,8 @@ OBS_SCALE: dict[str, tuple[float, ...]] = {
 }
 
 
-def make_env(env_id: str, *, horizon: int, scale_obs: bool = True) -> gym.Env:
+def make_env(env_id: str, *, horizon: int, scale_obs: bool = True,
+             render_mode: str | None = None) -> gym.Env:
     """``gym.make(env_id)`` with its time limit set to ``horizon`` steps.
 
     CartPole-v1 with ``horizon = 100`` is the paper's task: +1 a step, 100 is the best total.
@@ -28,7 +29,8 @@ def make_env(env_id: str, *, horizon: int, scale_obs: bool = True) -> gym.Env:
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
     try:
-        env = gym.make(env_id, max_episode_steps=horizon)
+        kw = {} if render_mode is None else {"render_mode": render_mode}
+        env = gym.make(env_id, max_episode_steps=horizon, **kw)
     except gym.error.Error as e:
         raise ValueError(f"unknown environment {env_id!r}: {e}") from None
     if scale_obs and env_id in OBS_SCALE:

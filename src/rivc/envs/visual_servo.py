@@ -133,6 +133,10 @@ class VisualServoEnv(gym.Env):
         """RGB image of the whole strip with the camera frame outlined (``rgb_array``)."""
         if self.render_mode != "rgb_array":
             return None
+        return self.render_strip()
+
+    def render_strip(self) -> np.ndarray:
+        """RGB ``[frame_size, field_width, 3]``: the strip, the camera window outlined in red."""
         ys = np.arange(self.frame_size) + 0.5
         xs = np.arange(self.field_width) + 0.5
         g = disc_image(xs, ys, self.ball_x(self.t), self.frame_size / 2, self.ball_radius,

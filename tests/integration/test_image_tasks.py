@@ -1,0 +1,53 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from safetensors.torch import load_file
+
+from rivc.run import latest_checkpoint, read_metrics
+from rivc.snn import SNN
+
+TINY_IMAGE = ("--preset", "tiny", "--convs", "4x8s4", "4x4s2", "--hidden", "16",
+              "--episodes", "2", "--epochs", "1", "--reward-scale", "0.02")
+
+
+@pytest.mark.parametrize("env_id,horizon,n_actions", [("VisualServo-v0", 12, 7),
+                                                      ("PanTilt-v0", 8, 9)])
+def test_train_eval_render_an_image_task(rivc, tmp_path, env_id, horizon, n_actions):
+    out = tmp_path / "run"
+    rivc("train", *TINY_IMAGE, "--env", env_id, "--horizon", horizon, "--out", out)
+    rows = read_metrics(out)
+    assert [r["samples"] for r in rows] == [2 * horizon] * 2
+    theta = load_file(str(latest_checkpoint(out) / "theta_f.safetensors"))
+    assert [tuple(v.shape) for v in theta.values()] == [
+        (4, 3, 8, 8), (4, 4, 4, 4), (16, 4 * 9 * 9), (n_actions, 16)]
+    snn = SNN.load(out / "snn_policy.safetensors")
+    assert [la.kind for la in snn.layers] == ["conv", "conv", "linear", "linear"]
+    assert snn.input_scale == pytest.approx(1 / 255)
+
+    res = json.loads(rivc("eval", out, "--episodes", "2", "--json").stdout)
+    assert set(res["reference"]) == {"random", "still"}
+    assert res["snn"]["mean"] <= 0 and 0 <= res["agreement"] <= 1
+
+    proc = rivc("render", out, "--out", tmp_path / "ep.gif", "--greedy")
+    assert f"{horizon} steps" in proc.stdout
+    gif = Image.open(tmp_path / "ep.gif")
+    assert gif.n_frames == horizon + 1  # the reset frame, then one per step
+    frame = np.asarray(gif.convert("RGB"))
+    assert frame.shape[1] >= 84 * 4 and frame.std() > 0
+    assert (tmp_path / "ep_trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_render_refuses_other_formats(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", *TINY_IMAGE, "--env", "VisualServo-v0", "--horizon", "5", "--iterations", "1",
+         "--out", out)
+    proc = rivc("render", out, "--out", tmp_path / "ep.mp4", check=False)
+    assert proc.returncode == 2 and "--out must end in .gif" in proc.stderr
+
+
+def test_bad_convs_are_named(rivc, tmp_path):
+    proc = rivc("train", "--preset", "tiny", "--env", "VisualServo-v0", "--convs", "8x8",
+                "--out", tmp_path / "r", check=False)
+    assert proc.returncode == 2 and "'8x8' is not OUTxKERNELsSTRIDE" in proc.stderr
