@@ -19,3 +19,15 @@ def test_rstdp_improves_on_a_random_policy(tmp_path):
                 progress=print)
     last5 = np.mean([r["reward_mean"] for r in read_metrics(run)[-5:]])
     assert last5 >= RANDOM_POLICY_REWARD + 5, last5
+
+
+def test_fpnn_cvi_learns(tmp_path):
+    # measured (`rivc compare --methods fpnn-cvi --seeds 0 1 2`, 25 iterations): rewards reach
+    # 100 at iteration 10, 10 and 9 and end at 100, 97, 100. Twelve iterations here: the mean
+    # of the last three must be far above random (22.9) and near the top.
+    run = train(preset("cartpole-quick", method="fpnn-cvi", seed=0, threads=1,
+                       iterations=12), tmp_path / "f", progress=print)
+    rows = read_metrics(run)
+    last3 = np.mean([r["reward_mean"] for r in rows[-3:]])
+    assert rows[0]["reward_mean"] < 50
+    assert last3 >= 80, [round(r["reward_mean"]) for r in rows]

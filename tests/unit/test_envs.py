@@ -73,8 +73,8 @@ def test_visual_servo_reward_and_ball_position_from_the_geometry():
         x_agent = 126 - 10 + t
         x_ball = 126 + 40 * math.sin(2 * math.pi * t / 80)  # the documented motion
         assert r == pytest.approx(-abs(x_agent - x_ball), abs=1e-9)
-        frame = env.frame().astype(np.float64) - 30
-        if frame.max() < 200:  # ball (partly) out of the frame
+        frame = env.frame().astype(np.float64) - env.background
+        if frame.max() < 200 or frame[:, [0, -1]].any():  # ball (partly) out of the frame
             continue
         cols = np.arange(84) + 0.5
         centroid = (frame.sum(0) * cols).sum() / frame.sum()
@@ -116,7 +116,7 @@ def test_pan_tilt_ball_is_drawn_where_the_geometry_puts_it_and_reward_is_its_dis
         u, v = project(env.pan, env.tilt, az, el, f)
         assert env.ball_pixel() == pytest.approx((u, v), abs=1e-9)
         assert r == pytest.approx(-min(math.hypot(u - 42, v - 42), 84.0), abs=1e-9)
-        img = env.frame().astype(np.float64) - 40
+        img = env.frame().astype(np.float64) - env.background
         if not (8 < u < 76 and 8 < v < 76):
             continue
         seen += 1

@@ -15,8 +15,12 @@ Why 3 frames: with the defaults the ball's speed varies between 0 and
 ``2π·40/80 ≈ 3.1`` px a step and reverses every 40 steps, so where it is does not say where
 it goes; the last 3 frames (the observation, oldest first) carry its velocity, and a policy
 that moves toward where the ball *will* be loses less than one that chases where it *is*.
-The parameters are constructor arguments (``gym.make("VisualServo-v0", ball_radius=4)``);
-docs/tasks.md has a picture.
+Colours: a white ball (255) on a black strip (0). Bias-free quantized layers read a uniform
+grey background as a large constant input: with ``background=30`` the second convolution of
+the quick preset's CNN saturates (every unit at 0 or 1 whatever the ball does), P is the
+same for every frame and nothing is learned; on black only the units that see the ball are
+active. The parameters are constructor arguments (``gym.make("VisualServo-v0",
+ball_radius=4)``); docs/tasks.md has a picture.
 """
 
 from __future__ import annotations
@@ -55,8 +59,8 @@ class VisualServoEnv(gym.Env):
         ball_period: float = 80.0,
         ball_phase: float = 0.0,
         agent_offset: int = -20,
-        background: int = 30,
-        ball_intensity: int = 230,
+        background: int = 0,
+        ball_intensity: int = 255,
         frames: int = 3,
         render_mode: str | None = None,
     ) -> None:
