@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--connect", default="tcp://127.0.0.1:5555")
     ed.add_argument("--env", default="CartPole-v1", help="gymnasium id [default: CartPole-v1]")
     ed.add_argument("--horizon", type=int, default=100, help="T [default: 100]")
+    ed.add_argument("--env-options", nargs="+", default=(), metavar="KEY=VALUE",
+                    help="constructor arguments of the environment (docs/tasks.md)")
     ed.add_argument("--edge-id", default=None, help="a stable name [default: random]")
     ed.add_argument("--key", type=Path, default=None, help="this edge's .key_secret file")
     ed.add_argument("--server-key", type=Path, default=None, help="the learner's server.key")
@@ -273,7 +275,8 @@ def _cmd_edge(args: argparse.Namespace) -> int:
 
     edge = Edge(connect=args.connect, env_id=args.env, horizon=args.horizon,
                 edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
-                timeout_s=args.timeout, log=lambda s: print(s, flush=True))
+                timeout_s=args.timeout, log=lambda s: print(s, flush=True),
+                env_options=args.env_options)
     try:
         n = edge.run(max_episodes=args.max_episodes, reconnect_s=args.give_up)
     except TimeoutError as e:

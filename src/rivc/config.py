@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 
 from rivc.algos.methods import METHODS as _METHODS
 from rivc.algos.rstdp import RSTDPConfig
+from rivc.envs.registry import parse_env_options
 from rivc.nets import parse_convs
 from rivc.quant import FLOAT_BITS
 from rivc.snn.chips import PROFILES
@@ -31,6 +32,8 @@ class TrainConfig:
 
     preset: str = _f("cartpole-quick", "name of the preset these values started from")
     env: str = _f("CartPole-v1", "gymnasium environment id")
+    env_options: tuple[str, ...] = _f((), "constructor arguments of the environment, KEY=VALUE "
+                                          "(e.g. trajectory=random clutter=8; docs/tasks.md)")
     method: str = _f("rivc", f"training method, one of {METHODS}")
     hidden: tuple[int, ...] = _f((256, 256), "widths of the fully connected hidden layers")
     convs: tuple[str, ...] = _f(("16x7s2", "32x5s2", "64x5s1", "64x3s1"),
@@ -83,6 +86,7 @@ class TrainConfig:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
         d["convs"] = list(self.convs)
+        d["env_options"] = list(self.env_options)
         return d
 
     @classmethod
@@ -92,7 +96,7 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown config keys {unknown}; known: {sorted(known)}")
         d = dict(d)
-        for key in ("hidden", "convs"):
+        for key in ("hidden", "convs", "env_options"):
             if key in d:
                 d[key] = tuple(d[key])
         if isinstance(d.get("rstdp"), dict):
@@ -135,6 +139,9 @@ def _validate(c: TrainConfig) -> None:
     _need(isinstance(c.convs, tuple),
           f"convs must be a tuple of OUTxKERNELsSTRIDE, got {c.convs!r}")
     parse_convs(c.convs)
+    _need(isinstance(c.env_options, tuple),
+          f"env_options must be a tuple of KEY=VALUE, got {c.env_options!r}")
+    parse_env_options(c.env_options)
     _need(_is_num(c.reward_scale) and c.reward_scale > 0,
           f"reward_scale must be a finite number > 0, got {c.reward_scale!r}")
     _need(_is_num(c.norm_percentile) and 0 < c.norm_percentile <= 100,

@@ -47,7 +47,7 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, SNN | RSTDPNet, QNet | None]:
     if get_method(cfg.method).learner == "rstdp":
         return cfg, snn, None
     state = load_file(str(ckpt / "theta_f.safetensors"))
-    env = make_env(cfg.env, horizon=cfg.horizon)
+    env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options)
     space = env.observation_space
     qnet = build_net(cfg, space.shape, int(env.action_space.n), str(np.dtype(space.dtype)))
     env.close()
@@ -64,7 +64,7 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
              greedy: bool = False) -> dict:
     """Run ``episodes`` episodes with the SNN and with the QNN policy (same episode seeds)."""
     cfg, snn, qnet = load_run(run_dir)
-    env = make_env(cfg.env, horizon=cfg.horizon)
+    env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options)
     seeds = np.random.default_rng(seed).integers(0, 2**31 - 1, size=episodes).tolist()
     out = {}
     states = None
@@ -83,5 +83,5 @@ def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
                         else agreement_rate(qnet, snn, torch.as_tensor(states)))
     if cfg.env in STILL_ACTION:  # image tasks: what random moves and standing still score
         out["reference"] = reference_returns(cfg.env, horizon=cfg.horizon, episodes=episodes,
-                                             seed=seed)
+                                             seed=seed, options=cfg.env_options)
     return out

@@ -109,8 +109,9 @@ def episode_seeds(policy_seed: int, n_episodes: int) -> tuple[list[int], list[in
 class LocalCollector:
     """An in-process edge: ``n_envs`` copies of the task run in lockstep with the SNN policy."""
 
-    def __init__(self, *, env_id: str, horizon: int, n_envs: int) -> None:
-        self.envs = [make_env(env_id, horizon=horizon) for _ in range(n_envs)]
+    def __init__(self, *, env_id: str, horizon: int, n_envs: int, env_options=()) -> None:
+        self.envs = [make_env(env_id, horizon=horizon, options=env_options)
+                     for _ in range(n_envs)]
 
     def spaces(self) -> tuple[tuple[int, ...], int, str]:
         """(observation shape, number of actions, observation dtype): all the learner knows of

@@ -88,7 +88,7 @@ def play_episode(run_dir: Path, *, seed: int = 0, greedy: bool = False) -> tuple
     """One episode of the run's saved SNN policy (softmax(β·P) sampling, or argmax)."""
     cfg, snn, _ = load_run(run_dir)
     image_task = cfg.env in ("VisualServo-v0", "PanTilt-v0")
-    env = make_env(cfg.env, horizon=cfg.horizon,
+    env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options,
                    render_mode=None if image_task else "rgb_array")
     policy = SoftmaxPolicy(snn, beta=cfg.beta, greedy=greedy,
                            episode_seeds=[derive_seed(seed, 7)])

@@ -175,7 +175,8 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str = "") -> None:
 
 
 def _collector_for(cfg: TrainConfig) -> LocalCollector:
-    return LocalCollector(env_id=cfg.env, horizon=cfg.horizon, n_envs=cfg.lockstep_envs)
+    return LocalCollector(env_id=cfg.env, horizon=cfg.horizon, n_envs=cfg.lockstep_envs,
+                          env_options=cfg.env_options)
 
 
 def _learner_for(cfg: TrainConfig, collector) -> Learner | RSTDPLearner:
@@ -190,7 +191,12 @@ def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,
     ``collector`` (default: in-process :class:`LocalCollector`) is where samples come from,
     e.g. a :class:`rivc.edge.learner.NetworkCollector`; the learner does not know which.
     """
-    run_dir = prepare_run_dir(run_dir)
+    collector = collector or _collector_for(cfg)  # a bad env or env option fails here,
+    try:                                             # before anything is written
+        run_dir = prepare_run_dir(run_dir)
+    except BaseException:
+        collector.close()
+        raise
     atomic_write_json(run_dir / CONFIG, cfg.to_dict())
     return _loop(cfg, run_dir, start=0, progress=progress, collector=collector)
 

@@ -51,3 +51,19 @@ def test_bad_convs_are_named(rivc, tmp_path):
     proc = rivc("train", "--preset", "tiny", "--env", "VisualServo-v0", "--convs", "8x8",
                 "--out", tmp_path / "r", check=False)
     assert proc.returncode == 2 and "'8x8' is not OUTxKERNELsSTRIDE" in proc.stderr
+
+
+def test_env_options_reach_the_environment_and_bad_ones_write_nothing(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", *TINY_IMAGE, "--env", "PanTilt-v0", "--horizon", "4", "--iterations", "1",
+         "--env-options", "trajectory=random", "hop_steps=2", "noise=3.5", "--out", out)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["env_options"] == ["trajectory=random", "hop_steps=2", "noise=3.5"]
+    from rivc.envs import make_env
+
+    env = make_env("PanTilt-v0", horizon=4, options=cfg["env_options"]).unwrapped
+    assert (env.trajectory, env.hop_steps, env.noise) == ("random", 2, 3.5)
+    bad = rivc("train", *TINY_IMAGE, "--env", "PanTilt-v0", "--env-options", "colour=red",
+               "--out", tmp_path / "bad", check=False)
+    assert bad.returncode == 2 and "'colour'" in bad.stderr
+    assert not (tmp_path / "bad").exists()

@@ -252,3 +252,28 @@ def test_paper_cnn_layout():
     snn = convert(net)
     assert [la.kind for la in snn.layers] == ["conv"] * 4 + ["linear"] * 3
     assert snn.timesteps == 15 and snn.input_scale == 1 / 255
+
+
+def test_chunked_simulation_equals_one_observation_at_a_time(monkeypatch):
+    """simulate() splits large batches into chunks; every observation is simulated on its own,
+    so the result must be bit-identical whatever the chunk size."""
+    import importlib
+
+    from rivc.nets import cnn, parse_convs
+
+    sim = importlib.import_module("rivc.snn.simulate")
+    torch.manual_seed(1)
+    net = cnn((3, 84, 84), 7, convs=parse_convs(("8x8s4", "16x4s2")), hidden=(64,), bits=4,
+              input_scale=1 / 255)
+    with torch.no_grad():
+        net.layers[-1].weight.normal_()
+    snn = convert(net)
+    x = diverse_visual_servo_states(13)
+    assert sim.chunk_size(snn, (3, 84, 84)) == 2**21 // (15 * 8 * 20 * 20)
+    one = [sim.simulate(snn, x[i : i + 1]) for i in range(13)]
+    monkeypatch.setattr(sim, "CHUNK_ELEMENTS", 15 * 8 * 20 * 20 * 4)  # chunks of 4: 4+4+4+1
+    assert sim.chunk_size(snn, (3, 84, 84)) == 4
+    res = sim.simulate(snn, x)
+    assert torch.equal(res.p, torch.cat([r.p for r in one]))
+    for layer, counts in enumerate(res.counts):
+        assert torch.equal(counts, torch.cat([r.counts[layer] for r in one]))

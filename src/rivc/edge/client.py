@@ -45,11 +45,12 @@ def load_runtime(kind: str, artifact: bytes):
 class Edge:
     def __init__(self, *, connect: str, env_id: str, horizon: int, edge_id: str | None = None,
                  secret_key: Path | None = None, server_key: Path | None = None,
-                 timeout_s: float = 10.0, log: Callable[[str], None] = print) -> None:
+                 timeout_s: float = 10.0, log: Callable[[str], None] = print,
+                 env_options=()) -> None:
         self.connect, self.timeout_ms = connect, int(timeout_s * 1000)
         self.edge_id = edge_id or f"edge-{uuid.uuid4().hex[:8]}"
         self.env_id, self.horizon = env_id, horizon
-        self.env = make_env(env_id, horizon=horizon)
+        self.env = make_env(env_id, horizon=horizon, options=env_options)
         self.log = log
         self.keys = None
         if secret_key is not None:

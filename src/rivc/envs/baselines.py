@@ -15,11 +15,11 @@ STILL_ACTION: dict[str, int] = {"VisualServo-v0": 3, "PanTilt-v0": 8}
 """The action that does not move the camera, per task."""
 
 
-def reference_returns(env_id: str, *, horizon: int, episodes: int = 20,
-                      seed: int = 0) -> dict[str, dict[str, float]]:
+def reference_returns(env_id: str, *, horizon: int, episodes: int = 20, seed: int = 0,
+                      options=()) -> dict[str, dict[str, float]]:
     """Mean and std of the episode return of ``random`` and (where the task has one) ``still``
     over ``episodes`` episodes (reset seeds and random actions from ``seed``)."""
-    env = make_env(env_id, horizon=horizon)
+    env = make_env(env_id, horizon=horizon, options=options)
     rng = np.random.default_rng(seed)
     resets = rng.integers(0, 2**31 - 1, size=episodes)
     out = {}

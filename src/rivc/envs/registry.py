@@ -19,20 +19,46 @@ OBS_SCALE: dict[str, tuple[float, ...]] = {
 }
 
 
+def parse_env_options(items) -> dict:
+    """``("trajectory=random", "clutter=8")`` → ``{"trajectory": "random", "clutter": 8}``.
+
+    Values are read as JSON where they parse (numbers, booleans, lists), else as strings.
+    """
+    import json
+
+    out = {}
+    for item in items or ():
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip().isidentifier():
+            raise ValueError(f"environment option {item!r} is not KEY=VALUE "
+                             "(e.g. trajectory=random)")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
 def make_env(env_id: str, *, horizon: int, scale_obs: bool = True,
-             render_mode: str | None = None) -> gym.Env:
+             render_mode: str | None = None, options=()) -> gym.Env:
     """``gym.make(env_id)`` with its time limit set to ``horizon`` steps.
 
     CartPole-v1 with ``horizon = 100`` is the paper's task: +1 a step, 100 is the best total.
     With ``scale_obs`` the observation is divided by ``OBS_SCALE[env_id]`` when listed.
+    ``options`` are constructor arguments of the environment, as ``KEY=VALUE`` strings
+    (:func:`parse_env_options`) or a dict.
     """
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
     try:
-        kw = {} if render_mode is None else {"render_mode": render_mode}
+        kw = dict(options) if isinstance(options, dict) else parse_env_options(options)
+        if render_mode is not None:
+            kw["render_mode"] = render_mode
         env = gym.make(env_id, max_episode_steps=horizon, **kw)
     except gym.error.Error as e:
         raise ValueError(f"unknown environment {env_id!r}: {e}") from None
+    except TypeError as e:
+        raise ValueError(f"environment options {options!r} not accepted by {env_id}: {e}") from None
     if scale_obs and env_id in OBS_SCALE:
         scale = np.asarray(OBS_SCALE[env_id], dtype=np.float32)
         space = env.observation_space

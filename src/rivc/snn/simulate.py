@@ -101,9 +101,41 @@ def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
     return torch.float64
 
 
+CHUNK_ELEMENTS = 2**21
+"""Observations are simulated in chunks of about this many membrane values (timesteps ×
+observations × the largest hidden layer): the per-step updates then stay in cache. On the
+paper's CNN, 500 frames take 2.7× less time in chunks of 5 than in one batch; the result is
+bit-identical (each observation is simulated independently)."""
+
+
+def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
+    """Observations per chunk for ``snn`` on observations of shape ``obs_shape``."""
+    hw = tuple(obs_shape[1:]) if len(obs_shape) == 3 else None
+    largest = 1
+    for layer in snn.layers[:-1]:
+        out = layer.weight.shape[0]
+        if layer.kind == "conv" and hw is not None:
+            k = layer.weight.shape[-1]
+            hw = tuple((n + 2 * layer.padding - k) // layer.stride + 1 for n in hw)
+            largest = max(largest, out * hw[0] * hw[1])
+        else:
+            largest = max(largest, out)
+    return max(1, CHUNK_ELEMENTS // (snn.timesteps * largest))
+
+
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
-    x = prepare_input(torch.as_tensor(obs), scale=snn.input_scale, constant=snn.input_bias)
+    obs = torch.as_tensor(obs)
+    size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
+    if len(obs) <= size:
+        return _simulate(snn, obs)
+    parts = [_simulate(snn, obs[i : i + size]) for i in range(0, len(obs), size)]
+    return SimResult(p=torch.cat([r.p for r in parts]),
+                     counts=[torch.cat(c) for c in zip(*(r.counts for r in parts))])
+
+
+def _simulate(snn: SNN, obs: Tensor) -> SimResult:
+    x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias)
     T = snn.timesteps
     first = snn.layers[0]
     c = _apply(first, x, first.weight / first.grid)
