@@ -236,3 +236,25 @@ def test_random_frames_get_error_replies(learner_with_edge, frame):
     reply = ask(sock, frame)
     assert reply["type"] in ("error", "welcome", "wait", "assign", "ack", "policy")
     assert serve.poll() is None
+
+
+def test_an_image_task_over_the_network_equals_the_in_process_run(tmp_path):
+    """PanTilt-v0 frames (uint8 [3, 84, 84], ~0.4 MB an episode) go up from a real edge with
+    nuisance options; the learner trains the CNN on them exactly as in one process."""
+    port = free_port()
+    cfg = ["--preset", "tiny", "--env", "PanTilt-v0", "--horizon", "6", "--convs", "4x8s4",
+           "--hidden", "8", "--episodes", "2", "--epochs", "1", "--reward-scale", "0.02",
+           "--env-options", "noise=3", "clutter=4"]
+    serve = start("serve", *cfg, "--iterations", 2, "--edges", 1,
+                  "--bind", f"tcp://127.0.0.1:{port}", "--out", tmp_path / "net")
+    e = start("edge", "--connect", f"tcp://127.0.0.1:{port}", "--env", "PanTilt-v0",
+              "--horizon", "6", "--env-options", "noise=3", "clutter=4", "--edge-id", "cam",
+              "--timeout", "5", "--give-up", "20")
+    assert wait(serve) == 0
+    wait(e, 60)
+    subprocess.run([sys.executable, "-m", "rivc.cli", "train", *cfg, "--iterations", "2",
+                    "--out", str(tmp_path / "local"), "--quiet"], check=True, timeout=180)
+    net, local = read_metrics(tmp_path / "net"), read_metrics(tmp_path / "local")
+    assert [r["samples"] for r in net] == [r["samples"] for r in local] == [12, 12]
+    assert [r["reward_mean"] for r in net] == [r["reward_mean"] for r in local]
+    assert net[-1]["bytes_in"] > 12 * 2 * 3 * 84 * 84  # the frames really went over the wire
