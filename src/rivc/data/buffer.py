@@ -88,10 +88,13 @@ class ReplayBuffer:
             ]
 
     def tensors(self, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
-        """Everything in D, oldest first, as tensors (observations as float32)."""
+        """Everything in D, oldest first, as tensors. Observations are float32, except uint8
+        camera frames, which stay uint8 (4× less memory; the network scales them per batch,
+        :func:`rivc.quant.prepare_input`)."""
         out = {k: torch.as_tensor(v, device=device) for k, v in self._data.items()}
-        out["obs"] = out["obs"].to(torch.float32)
-        out["next_obs"] = out["next_obs"].to(torch.float32)
+        for key in ("obs", "next_obs"):
+            if out[key].dtype != torch.uint8:
+                out[key] = out[key].to(torch.float32)
         return out
 
     def save(self, path: Path) -> None:
