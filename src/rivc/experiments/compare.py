@@ -24,6 +24,23 @@ PAPER_RATIO_CARTPOLE = {"rivc": 1.0, "rivc-no-gio": 0.75, "rivc-no-quant": 0.75,
 """Total reward relative to RIVC on CartPole as the paper reports it (SPEC §8; the paper
 gives no number for DRL2SNN on CartPole beyond its low agreement rate)."""
 
+PAPER_RATIO_VISUAL_SERVO = {"rivc": 1.0, "rivc-no-gio": 0.83, "r-stdp": 0.0}
+"""Visual servo (SPEC §8): only RIVC learns, RIVC w/o GIO ≈ 83% of RIVC, R-STDP does not
+progress (0). The paper does not say how it forms a ratio of negative rewards."""
+
+PAPER_RATIOS = {"CartPole-v1": PAPER_RATIO_CARTPOLE, "VisualServo-v0": PAPER_RATIO_VISUAL_SERVO}
+
+
+def ratio_baseline(env_id: str, horizon: int) -> float:
+    """What a ratio to RIVC is measured from: 0 for CartPole (rewards are positive), the
+    random policy's mean return for the image tasks, whose rewards are negative — their ratio
+    is ``(R − R_random) / (R_rivc − R_random)``, the share of RIVC's gain over random."""
+    from rivc.envs.baselines import STILL_ACTION, reference_returns
+
+    if env_id not in STILL_ACTION:
+        return 0.0
+    return reference_returns(env_id, horizon=horizon, episodes=20)["random"]["mean"]
+
 
 def run_all(*, preset_name: str, methods: list[str], seeds: list[int], out: Path,
             overrides: dict | None = None, progress=print) -> dict:
@@ -46,24 +63,30 @@ def run_all(*, preset_name: str, methods: list[str], seeds: list[int], out: Path
             results.setdefault(method, []).append(
                 {"seed": seed, "rows": rows, "final": rows[-1]["reward_mean"]})
             progress(f"{method} seed {seed}: final SNN reward {rows[-1]['reward_mean']:.1f}")
-    summary = summarize(results)
+    base_cfg = preset(preset_name, **(overrides or {}))
+    zero = ratio_baseline(base_cfg.env, base_cfg.horizon)
+    summary = summarize(results, paper=PAPER_RATIOS.get(base_cfg.env, {}), zero=zero)
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "summary.md", table(summary, preset_name, seeds))
+    atomic_write_text(out / "summary.md", table(summary, preset_name, seeds, zero=zero))
     plot(results, out / "comparison.png", title=f"{preset_name}, seeds {seeds}")
     return summary
 
 
-def summarize(results: dict[str, list[dict]]) -> dict:
+def summarize(results: dict[str, list[dict]], *, paper: dict | None = None,
+              zero: float = 0.0) -> dict:
+    """Per method: final reward mean/std, ratio to RIVC measured from ``zero``
+    (:func:`ratio_baseline`), the paper's ratio, agreement and seconds per run."""
+    paper = PAPER_RATIO_CARTPOLE if paper is None else paper
     summary = {}
-    base = np.mean([r["final"] for r in results["rivc"]]) if "rivc" in results else None
+    base = np.mean([r["final"] for r in results["rivc"]]) - zero if "rivc" in results else None
     for method, runs in results.items():
         finals = np.asarray([r["final"] for r in runs])
         agree = [r["rows"][-1]["agreement"] for r in runs if r["rows"][-1]["agreement"] is not None]
         summary[method] = {
             "final_mean": float(finals.mean()), "final_std": float(finals.std()),
             "finals": finals.tolist(),
-            "ratio_to_rivc": None if not base else float(finals.mean() / base),
-            "paper_ratio": PAPER_RATIO_CARTPOLE.get(method),
+            "ratio_to_rivc": None if not base else float((finals.mean() - zero) / base),
+            "paper_ratio": paper.get(method),
             "agreement_mean": float(np.mean(agree)) if agree else None,
             "seconds": float(np.mean([sum(x["collect_s"] + x["update_s"] + x["convert_s"]
                                           for x in r["rows"]) for r in runs])),
@@ -71,10 +94,12 @@ def summarize(results: dict[str, list[dict]]) -> dict:
     return summary
 
 
-def table(summary: dict, preset_name: str, seeds: list[int]) -> str:
-    lines = [f"Final SNN reward (last iteration, mean ± std over seeds {seeds}), {preset_name}",
-             "", "| method | final reward | ratio to RIVC | paper's ratio | agreement | s/run |",
-             "|---|---|---|---|---|---|"]
+def table(summary: dict, preset_name: str, seeds: list[int], *, zero: float = 0.0) -> str:
+    lines = [f"Final SNN reward (last iteration, mean ± std over seeds {seeds}), {preset_name}"]
+    if zero:
+        lines.append(f"Ratios to RIVC are of the gain over a random policy ({zero:.1f}).")
+    lines += ["", "| method | final reward | ratio to RIVC | paper's ratio | agreement | s/run |",
+              "|---|---|---|---|---|---|"]
     for m, s in summary.items():
         ratio = "—" if s["ratio_to_rivc"] is None else f"{s['ratio_to_rivc']:.2f}"
         paper = "—" if s["paper_ratio"] is None else f"{s['paper_ratio']:.2f}"
