@@ -277,3 +277,18 @@ def test_chunked_simulation_equals_one_observation_at_a_time(monkeypatch):
     assert torch.equal(res.p, torch.cat([r.p for r in one]))
     for layer, counts in enumerate(res.counts):
         assert torch.equal(counts, torch.cat([r.counts[layer] for r in one]))
+
+
+@pytest.mark.parametrize("bits,dtype", [(4, "I8"), (7, "I8"), (8, "I32")])
+def test_file_stores_grid_weights_in_the_smallest_integer_type(bits, dtype):
+    import json
+    import struct
+
+    snn = convert(mlp(4, (16,), 2, bits=bits))
+    data = snn.to_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    assert {header[f"layers.{i}.weight"]["dtype"] for i in range(2)} == {dtype}
+    back = SNN.from_bytes(data)
+    for a, b in zip(snn.layers, back.layers):
+        assert torch.equal(a.weight, b.weight)

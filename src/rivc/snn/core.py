@@ -12,7 +12,8 @@ stored, so they cannot disagree with the weights:
 - The output layer accumulates and decodes to the QNN's units:
   ``P_s = (σ/n_L)·(W_L·Σ_t s_{L−1}(t)) / timesteps``.
 
-File format (``.safetensors``): tensors ``layers.<i>.weight`` (int32 when on a grid, float32
+File format (``.safetensors``): tensors ``layers.<i>.weight`` (integers on a grid: int8 when
+the grid fits, ``n ≤ 127``, i.e. k ≤ 7 bits, int32 otherwise; float32
 for float weights) and the header metadata ``{"format": "rivc-snn", "format_version": "1",
 "snn": <JSON of everything else>}``. No pickle anywhere.
 """
@@ -129,7 +130,8 @@ class SNN:
         for i, layer in enumerate(self.layers):
             w = layer.weight.detach().cpu()
             tensors[f"layers.{i}.weight"] = (
-                w.to(torch.int32) if layer.grid > 1 else w.to(torch.float32)
+                w.to(torch.float32) if layer.grid == 1
+                else w.to(torch.int8 if layer.grid <= 127 else torch.int32)
             ).contiguous()
             specs.append(
                 {"kind": layer.kind, "grid": layer.grid, "stride": layer.stride,
