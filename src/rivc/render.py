@@ -2,10 +2,11 @@
 
 Writes an animated GIF — for the image tasks the camera frame (what the SNN sees, enlarged)
 with the ball's true centre (red ring), the image centre (green cross) and the step's reward;
-for ``VisualServo-v0`` the whole field strip with the camera window above it; for other
-gymnasium tasks the environment's own ``rgb_array`` frame — and a plot of the trajectories:
-for ``PanTilt-v0`` the target's and the camera's pan and tilt angles over time (the paper's
-Fig. 12), for ``VisualServo-v0`` the ball's and the camera's x position.
+for ``VisualServo-v0`` the whole field strip with the camera window above it; CartPole drawn
+from its state (no pygame needed); other gymnasium tasks their own ``rgb_array`` frame — and a
+plot of the trajectories: for ``PanTilt-v0`` the target's and the camera's pan and tilt angles
+over time (the paper's Fig. 12), for ``VisualServo-v0`` the ball's and the camera's x
+position, for CartPole the cart position and the pole angle.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -69,6 +71,24 @@ def _stack_vertical(top: np.ndarray, bottom: np.ndarray) -> np.ndarray:
     return np.concatenate(pad, axis=0)
 
 
+def _cartpole_image(state) -> np.ndarray:
+    """CartPole drawn from its true state (no pygame needed): track ±2.4 m, cart, pole."""
+    from PIL import Image, ImageDraw
+
+    x, _, theta, _ = (float(v) for v in state)
+    w, h, scale = 480, 240, 480 / 6.0  # 6 m of track across the image
+    img = Image.new("RGB", (w, h), (245, 245, 245))
+    d = ImageDraw.Draw(img)
+    ground = 170
+    d.line([(w / 2 - 2.4 * scale, ground), (w / 2 + 2.4 * scale, ground)], fill=(0, 0, 0), width=2)
+    cx = w / 2 + x * scale
+    d.rectangle([cx - 25, ground - 15, cx + 25, ground + 15], fill=(60, 60, 60))
+    length = 1.0 * scale  # the pole is 1 m long (half-length 0.5)
+    tip = (cx + length * np.sin(theta), ground - 15 - length * np.cos(theta))
+    d.line([(cx, ground - 15), tip], fill=(200, 130, 60), width=8)
+    return np.asarray(img)
+
+
 def _picture(env, obs: np.ndarray, t: int, reward: float | None, total: float) -> np.ndarray:
     base = env.unwrapped
     name = type(base).__name__
@@ -81,20 +101,28 @@ def _picture(env, obs: np.ndarray, t: int, reward: float | None, total: float) -
         return _with_caption(_stack_vertical(strip, cam), caption)
     if name == "PanTiltEnv":
         return _with_caption(_camera_image(obs[-1], base.ball_pixel()), caption)
-    return _with_caption(env.render(), caption)
+    if name == "CartPoleEnv":
+        return _with_caption(_cartpole_image(base.state), caption)
+    try:
+        frame = env.render()
+    except gym.error.DependencyNotInstalled as e:
+        raise ValueError(f"cannot draw {env.spec.id}: {e}") from None
+    if frame is None:
+        raise ValueError(f"{env.spec.id} has no rgb_array rendering to draw")
+    return _with_caption(frame, caption)
 
 
 def play_episode(run_dir: Path, *, seed: int = 0, greedy: bool = False) -> tuple[Episode, str]:
     """One episode of the run's saved SNN policy (softmax(β·P) sampling, or argmax)."""
     cfg, snn, _ = load_run(run_dir)
-    image_task = cfg.env in ("VisualServo-v0", "PanTilt-v0")
+    own_drawing = cfg.env in ("VisualServo-v0", "PanTilt-v0", "CartPole-v1")
     env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options,
-                   render_mode=None if image_task else "rgb_array")
+                   render_mode=None if own_drawing else "rgb_array")
     policy = SoftmaxPolicy(snn, beta=cfg.beta, greedy=greedy,
                            episode_seeds=[derive_seed(seed, 7)])
     ep = Episode()
     obs, info = env.reset(seed=seed)
-    ep.infos.append(info)
+    ep.infos.append(_with_state(env, info))
     ep.frames.append(_picture(env, obs, 0, None, 0.0))
     done = False
     while not done:
@@ -103,10 +131,18 @@ def play_episode(run_dir: Path, *, seed: int = 0, greedy: bool = False) -> tuple
         done = term or trunc
         ep.actions.append(a)
         ep.rewards.append(float(r))
-        ep.infos.append(info)
+        ep.infos.append(_with_state(env, info))
         ep.frames.append(_picture(env, obs, len(ep.rewards), float(r), ep.total))
     env.close()
     return ep, cfg.env
+
+
+def _with_state(env, info: dict) -> dict:
+    """``info``, plus CartPole's (x, θ) — its info is empty — for the trajectory plot."""
+    base = env.unwrapped
+    if type(base).__name__ == "CartPoleEnv":
+        return {**info, "cart": (float(base.state[0]), float(base.state[2]))}
+    return info
 
 
 def write_gif(frames: list[np.ndarray], path: Path, *, fps: float = 8.0) -> Path:
@@ -154,6 +190,16 @@ def plot_trajectories(ep: Episode, env_id: str, path: Path) -> Path | None:
         ax.set_ylabel("x (px)")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
+    elif env_id == "CartPole-v1":
+        fig, axes = plt.subplots(2, 1, figsize=(7, 4), sharex=True)
+        xs = np.array([i["cart"] for i in ep.infos])
+        axes[0].plot(xs[:, 0], "C0-")
+        axes[0].set_ylabel("cart x (m)")
+        axes[1].plot(np.degrees(xs[:, 1]), "C1-")
+        axes[1].set_ylabel("pole angle (°)")
+        axes[1].set_xlabel("step")
+        for ax in axes:
+            ax.grid(alpha=0.3)
     else:
         return None
     fig.suptitle(f"{env_id}: episode return {ep.total:.1f}", fontsize=10)

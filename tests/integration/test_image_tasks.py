@@ -67,3 +67,13 @@ def test_env_options_reach_the_environment_and_bad_ones_write_nothing(rivc, tmp_
                "--out", tmp_path / "bad", check=False)
     assert bad.returncode == 2 and "'colour'" in bad.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_render_cartpole_without_pygame(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "1", "--out", out, "--quiet")
+    proc = rivc("render", out, "--seed", "3")
+    steps = int(proc.stdout.split()[0])
+    gif = Image.open(out / "episode.gif")
+    assert gif.n_frames == steps + 1 and 1 <= steps <= 20
+    assert (out / "episode_trajectory.png").exists()
