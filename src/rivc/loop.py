@@ -134,14 +134,17 @@ class LocalCollector:
 
 @torch.no_grad()
 def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
-                    chunk: int = 8192) -> torch.Tensor:
+                    chunk: int | None = None) -> torch.Tensor:
     """Targets ``y`` for all of D with θ⁻ = the current θf (no noise), SPEC §3.
 
     CVI with α (``rivc``, ``rivc-no-quant``, ``fpnn-cvi``), CVI with α = 0 (``rivc-no-gio``),
-    or the DQN max target (``drl2snn``), as the config's method says.
+    or the DQN max target (``drl2snn``), as the config's method says. D goes through the
+    network in chunks (default: about 2^24 input values, e.g. 792 camera frames).
     """
     method = get_method(cfg.method)
     alpha = cfg.alpha if method.gio else 0.0
+    if chunk is None:
+        chunk = max(256, 2**24 // max(1, data["obs"][0].numel()))
     ys = []
     for s in range(0, len(data["actions"]), chunk):
         sl = slice(s, s + chunk)
