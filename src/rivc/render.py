@@ -67,7 +67,8 @@ def _with_caption(rgb: np.ndarray, text: str) -> np.ndarray:
 
 def _stack_vertical(top: np.ndarray, bottom: np.ndarray) -> np.ndarray:
     width = max(top.shape[1], bottom.shape[1])
-    pad = [np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0))) for a in (top, bottom)]
+    pad = [np.pad(a, ((0, 0), ((width - a.shape[1]) // 2, (width - a.shape[1] + 1) // 2),
+                      (0, 0)), constant_values=45) for a in (top, bottom)]
     return np.concatenate(pad, axis=0)
 
 
@@ -98,6 +99,7 @@ def _picture(env, obs: np.ndarray, t: int, reward: float | None, total: float) -
         cam = _camera_image(obs[-1], base.ball_in_frame())
         strip = base.render_strip()
         strip = np.repeat(np.repeat(strip, 2, axis=0), 2, axis=1)
+        strip[[0, -1], :] = strip[:, [0, -1]] = (90, 90, 90)  # the field's edges
         return _with_caption(_stack_vertical(strip, cam), caption)
     if name == "PanTiltEnv":
         return _with_caption(_camera_image(obs[-1], base.ball_pixel()), caption)
