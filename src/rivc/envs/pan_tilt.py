@@ -36,6 +36,8 @@ import math
 import gymnasium as gym
 import numpy as np
 
+from rivc.envs.checks import check, check_frame_args
+
 COMPASS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 0))
 """(pan, tilt) direction of actions 0..8: N, NE, E, SE, S, SW, W, NW, stop."""
 
@@ -88,24 +90,23 @@ class PanTiltEnv(gym.Env):
         frames: int = 3,
         render_mode: str | None = None,
     ) -> None:
-        _check(trajectory in ("figure8", "random"),
-               f"trajectory must be 'figure8' or 'random', got {trajectory!r}")
-        _check(isinstance(image_size, int) and image_size >= 8,
-               f"image_size must be an integer >= 8, got {image_size!r}")
-        _check(0 < fov < 180, f"fov must be in (0, 180) degrees, got {fov!r}")
-        _check(ball_radius > 0, f"ball_radius must be > 0 degrees, got {ball_radius!r}")
-        _check(dt > 0, f"dt (control period, s) must be > 0, got {dt!r}")
-        _check(isinstance(hop_steps, int) and hop_steps >= 1,
-               f"hop_steps must be a positive integer, got {hop_steps!r}")
+        check(trajectory in ("figure8", "random"),
+              f"trajectory must be 'figure8' or 'random', got {trajectory!r}")
+        check(isinstance(image_size, int) and image_size >= 8,
+              f"image_size must be an integer >= 8, got {image_size!r}")
+        check(0 < fov < 180, f"fov must be in (0, 180) degrees, got {fov!r}")
+        check(ball_radius > 0, f"ball_radius must be > 0 degrees, got {ball_radius!r}")
+        check(dt > 0, f"dt (control period, s) must be > 0, got {dt!r}")
+        check(isinstance(hop_steps, int) and hop_steps >= 1,
+              f"hop_steps must be a positive integer, got {hop_steps!r}")
         for name, (lo, hi) in (("pan_limits", pan_limits), ("tilt_limits", tilt_limits)):
-            _check(lo < hi and -90 < lo and hi < 90, f"{name} must be lo < hi within (−90, 90), "
-                                                     f"got {(lo, hi)!r}")
-        _check(isinstance(clutter, int) and clutter >= 0, f"clutter must be >= 0, got {clutter!r}")
-        _check(0 <= lighting < 1, f"lighting must be in [0, 1), got {lighting!r}")
-        _check(noise >= 0, f"noise must be >= 0, got {noise!r}")
-        _check(isinstance(frames, int) and frames >= 1, f"frames must be >= 1, got {frames!r}")
-        _check(render_mode in (None, "rgb_array"),
-               f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            check(lo < hi and -90 < lo and hi < 90, f"{name} must be lo < hi within (−90, 90), "
+                                                    f"got {(lo, hi)!r}")
+        check(isinstance(clutter, int) and clutter >= 0, f"clutter must be >= 0, got {clutter!r}")
+        check(0 <= lighting < 1, f"lighting must be in [0, 1), got {lighting!r}")
+        check(noise >= 0, f"noise must be >= 0, got {noise!r}")
+        check_frame_args(background=background, ball_intensity=ball_intensity, frames=frames,
+                         render_mode=render_mode)
         self.trajectory, self.size, self.fov = trajectory, image_size, float(fov)
         self.ball_radius, self.step_deg, self.dt = float(ball_radius), float(step_deg), float(dt)
         self.omega, self.amplitude, self.hop_steps = float(omega), tuple(amplitude), hop_steps
@@ -216,8 +217,3 @@ def _paint(img: np.ndarray, rays: np.ndarray, center: np.ndarray, radius_deg: fl
     ang = np.degrees(np.arccos(np.clip(rays @ center, -1.0, 1.0)))
     cover = np.clip((radius_deg - ang) * px_per_deg + 0.5, 0.0, 1.0)
     return img + (level - img) * cover
-
-
-def _check(ok: bool, msg: str) -> None:
-    if not ok:
-        raise ValueError(msg)

@@ -30,6 +30,8 @@ import math
 import gymnasium as gym
 import numpy as np
 
+from rivc.envs.checks import check, check_frame_args
+
 ACTIONS_PX = (-4, -2, -1, 0, 1, 2, 4)
 """Camera moves of the 7 actions, in pixels (action 3 does not move)."""
 
@@ -64,20 +66,17 @@ class VisualServoEnv(gym.Env):
         frames: int = 3,
         render_mode: str | None = None,
     ) -> None:
-        _check(isinstance(frame_size, int) and frame_size >= 8,
-               f"frame_size must be an integer >= 8, got {frame_size!r}")
-        _check(isinstance(field_width, int) and field_width >= frame_size,
-               f"field_width must be an integer >= frame_size ({frame_size}), got {field_width!r}")
-        _check(ball_radius > 0, f"ball_radius must be > 0, got {ball_radius!r}")
-        _check(ball_period > 0, f"ball_period must be > 0, got {ball_period!r}")
-        _check(0 <= ball_amplitude <= field_width / 2 - ball_radius,
-               f"ball_amplitude must be in [0, field_width/2 − ball_radius], "
-               f"got {ball_amplitude!r}")
-        for name, v in (("background", background), ("ball_intensity", ball_intensity)):
-            _check(isinstance(v, int) and 0 <= v <= 255, f"{name} must be in 0..255, got {v!r}")
-        _check(isinstance(frames, int) and frames >= 1, f"frames must be >= 1, got {frames!r}")
-        _check(render_mode in (None, "rgb_array"),
-               f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check(isinstance(frame_size, int) and frame_size >= 8,
+              f"frame_size must be an integer >= 8, got {frame_size!r}")
+        check(isinstance(field_width, int) and field_width >= frame_size,
+              f"field_width must be an integer >= frame_size ({frame_size}), got {field_width!r}")
+        check(ball_radius > 0, f"ball_radius must be > 0, got {ball_radius!r}")
+        check(ball_period > 0, f"ball_period must be > 0, got {ball_period!r}")
+        check(0 <= ball_amplitude <= field_width / 2 - ball_radius,
+              f"ball_amplitude must be in [0, field_width/2 − ball_radius], "
+              f"got {ball_amplitude!r}")
+        check_frame_args(background=background, ball_intensity=ball_intensity, frames=frames,
+                         render_mode=render_mode)
         self.frame_size, self.field_width = frame_size, field_width
         self.ball_radius, self.ball_amplitude = float(ball_radius), float(ball_amplitude)
         self.ball_period, self.ball_phase = float(ball_period), float(ball_phase)
@@ -150,8 +149,3 @@ class VisualServoEnv(gym.Env):
         rgb[:, [left, right]] = (255, 60, 60)
         rgb[[0, -1], left:right + 1] = (255, 60, 60)
         return rgb
-
-
-def _check(ok: bool, msg: str) -> None:
-    if not ok:
-        raise ValueError(msg)
