@@ -184,3 +184,12 @@ def test_bad_action_is_refused():
     env.reset()
     with pytest.raises(ValueError, match="action must be an integer in 0..6"):
         env.step(7)
+
+
+def test_reference_returns_of_standing_still_by_hand():
+    from rivc.envs.baselines import reference_returns
+
+    ref = reference_returns("VisualServo-v0", horizon=50, episodes=3)
+    by_hand = -sum(abs(106 - (126 + 40 * math.sin(2 * math.pi * t / 80))) for t in range(1, 51))
+    assert ref["still"]["mean"] == pytest.approx(by_hand, abs=1e-9) and ref["still"]["std"] < 1e-9
+    assert ref["random"]["mean"] < 0
