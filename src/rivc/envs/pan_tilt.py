@@ -201,7 +201,8 @@ class PanTiltEnv(gym.Env):
         self.tilt = float(np.clip(self.tilt + dt * self.step_deg, *self.tilt_limits))
         self.t += 1
         self._stack = [*self._stack[1:], self.frame()]
-        return np.stack(self._stack), -self.distance_px(), False, False, self._info()
+        info = self._info()
+        return np.stack(self._stack), -info["distance_px"], False, False, info
 
     def render(self):
         """The current camera image as RGB (``rgb_array``)."""
