@@ -18,10 +18,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rivc.config import preset
-from rivc.loop import build_net
-from rivc.run import read_metrics
-from rivc.snn import convert
+from rivc.learn.config import preset
+from rivc.learn.convert import convert
+from rivc.learn.learners import build_net
+from rivc.learn.run import read_metrics
 
 
 def rivc(*args) -> subprocess.Popen:

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from rivc.envs.visual_servo import VisualServoEnv
-from rivc.nets import cnn, parse_convs
-from rivc.snn import convert
+from rivc.learn.convert import convert
+from rivc.learn.nets import cnn, parse_convs
 
 sim = importlib.import_module("rivc.snn.simulate")  # the module; rivc.snn.simulate is a function
 

@@ -3,7 +3,7 @@
 Both run C epochs of minibatch CVI updates on the same replay D (real CartPole transitions
 from a random policy), from the same θf, with the same shuffles and weight noise:
 
-- rivc:  targets y computed once for all of D (θ⁻ is fixed for the iteration, SPEC §3);
+- rivc:  targets y computed once for all of D (θ⁻ is fixed for the iteration, docs/method.md §3);
 - naive: a frozen copy θ⁻ evaluated on s and s' of every minibatch to recompute y.
 
 Prints both times, the gradient steps per second and the ratio, and checks that both end at
@@ -21,13 +21,13 @@ import time
 import numpy as np
 import torch
 
-from rivc.algos.cvi import cvi_targets, td_loss
-from rivc.config import preset
-from rivc.data.buffer import ReplayBuffer
-from rivc.data.rollout import run_episodes
 from rivc.envs import make_env
-from rivc.loop import compute_targets, fit_targets, n_minibatches
-from rivc.nets import mlp
+from rivc.learn.buffer import ReplayBuffer
+from rivc.learn.config import preset
+from rivc.learn.cvi import cvi_targets, td_loss
+from rivc.learn.learners import compute_targets, fit_targets, n_minibatches
+from rivc.learn.nets import mlp
+from rivc.runtime.rollout import run_episodes
 
 
 def replay(samples: int, seed: int) -> dict[str, torch.Tensor]:

@@ -1,221 +1,251 @@
-"""The ``rivc`` command: ``rivc train`` and ``rivc eval``.
+"""The ``rivc`` command.
 
-``rivc train`` options are generated from :class:`rivc.config.TrainConfig`, so ``--help`` and
-the config cannot disagree. A value given on the command line overrides the preset's.
+Options of ``train`` and ``serve`` are generated from :class:`rivc.learn.config.TrainConfig`,
+those of ``edge`` from :class:`rivc.task.TaskConfig` (the task's settings, shared), so
+``--help`` and the configuration cannot disagree (:mod:`rivc.options`). A value given on the
+command line overrides the preset's. Only the chosen command's options are built, and each
+command imports what it needs when it runs: ``rivc edge`` loads no training code.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
-import types
-import typing
-from dataclasses import fields
+from collections.abc import Callable
 from pathlib import Path
 
-from rivc.algos.rstdp import RSTDPConfig
-from rivc.config import PRESETS, TrainConfig, preset
+from rivc.options import add_options, given
+from rivc.task import TaskConfig
 
-_SKIP = {"preset", "rstdp"}
-
-
-def _field_type(f) -> tuple[type, bool]:
-    """(element type, is a tuple) of a config field, unwrapping ``X | None``."""
-    hints = typing.get_type_hints(TrainConfig)
-    t = hints[f.name]
-    if isinstance(t, types.UnionType) or typing.get_origin(t) is typing.Union:
-        t = next(a for a in typing.get_args(t) if a is not type(None))
-    if typing.get_origin(t) is tuple:
-        return typing.get_args(t)[0], True
-    return t, False
+CONFIG_SKIP = frozenset({"preset"})
 
 
-def _add_config_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("config (override the preset; defaults shown are cartpole-quick's)")
-    base = preset("cartpole-quick")
-    for f in fields(TrainConfig):
-        if f.name in _SKIP:
-            continue
-        typ, many = _field_type(f)
-        default = getattr(base, f.name)
-        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        g.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            dest=f.name,
-            type=typ,
-            nargs="+" if many else None,
-            default=None,
-            metavar=f.name.upper(),
-            help=f"{f.metadata['help']} [default: {shown}]",
-        )
+def _progress(args) -> Callable[[str], None]:
+    return (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
 
 
-def _add_rstdp_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("R-STDP (method r-stdp)")
-    for f in fields(RSTDPConfig):
-        g.add_argument(f"--rstdp-{f.name.replace('_', '-')}", dest=f"rstdp__{f.name}",
-                       type=type(f.default), default=None, metavar=f.name.upper(),
-                       help=f"{f.metadata['help']} [default: {f.default}]")
+def _positive(kind: type, name: str, *, zero: bool = False):
+    """An argparse type: a finite number > 0 (>= 0 with ``zero``), named in the error."""
+    import math
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v) or v < 0 or (v == 0 and not zero):
+            raise argparse.ArgumentTypeError(f"{name} must be {'>= 0' if zero else '> 0'}, "
+                                             f"got {text!r}")
+        return v
+    return parse
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="rivc",
-        description="Robust Iterative Value Conversion: train SNN policies by deep RL.",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+# ------------------------------------------------------------------------------ builders
 
-    t = sub.add_parser("train", help="train a policy (default: the cartpole-quick preset)",
-                       description="Run Algorithm 1; every sample is collected by the SNN.")
-    t.add_argument("--preset", default="cartpole-quick",
+
+def _config_options(p: argparse.ArgumentParser) -> None:
+    from rivc.learn.config import PRESETS, TrainConfig, preset
+
+    p.add_argument("--preset", default="cartpole-quick",
                    help=f"starting values, one of {sorted(PRESETS)} [default: cartpole-quick]")
-    t.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=Path, default=None,
                    help="run directory to create [default: runs/<env>__<method>__<seed>__<time>]")
-    t.add_argument("--resume", type=Path, default=None, metavar="DIR",
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
                    help="continue the run in DIR from its last completed iteration "
                         "(only --iterations may be changed)")
-    t.add_argument("--quiet", action="store_true", help="no progress lines")
-    _add_config_options(t)
-    _add_rstdp_options(t)
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_options(p, TrainConfig, title="config (override the preset; defaults shown are "
+                                      "cartpole-quick's)",
+                shown=preset("cartpole-quick"), skip=CONFIG_SKIP)
 
-    e = sub.add_parser("eval", help="run a saved SNN (and its QNN) policy for N episodes",
-                       description="Episodes with the run's saved SNN and QNN policies, the "
-                                   "rewards of each, and the argmax agreement on the SNN's "
-                                   "states.")
-    e.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
-    e.add_argument("--episodes", type=int, default=10, help="episodes per policy [default: 10]")
-    e.add_argument("--seed", type=int, default=12345, help="seed of the episodes [default: 12345]")
-    e.add_argument("--greedy", action="store_true",
+
+def _build_train(p: argparse.ArgumentParser) -> None:
+    _config_options(p)
+
+
+def _build_serve(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("network")
+    g.add_argument("--bind", default="tcp://127.0.0.1:5555",
+                   help="ZeroMQ endpoint to listen on [default: tcp://127.0.0.1:5555]; "
+                        "anything but loopback needs --keys")
+    g.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                   help="CURVE keys made by `rivc keys DIR`: only edges listed in DIR/edges "
+                        "may connect, each under the name of its key, and all traffic is "
+                        "encrypted")
+    g.add_argument("--edges", type=_positive(int, "--edges"), default=1,
+                   help="edges to wait for before the first iteration [default: 1]")
+    g.add_argument("--episode-timeout", type=_positive(float, "--episode-timeout"),
+                   default=30.0, metavar="S",
+                   help="reassign an episode not back after S seconds [default: 30]")
+    g.add_argument("--keep-stale", action="store_true",
+                   help="keep samples of the last policy versions for episodes handed out "
+                        "then (default: count and drop)")
+    g.add_argument("--max-transitions", type=_positive(int, "--max-transitions"),
+                   default=100_000, help="largest sample batch accepted [default: 100000]")
+    g.add_argument("--max-frame-mb", type=_positive(float, "--max-frame-mb"), default=64.0,
+                   help="largest message accepted, MiB (ZeroMQ drops larger frames unread) "
+                        "[default: 64]")
+    g.add_argument("--max-held", type=_positive(int, "--max-held"), default=4,
+                   help="episodes one edge may hold at a time [default: 4]")
+    _config_options(p)
+
+
+def _build_edge(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", default="tcp://127.0.0.1:5555",
+                   help="the learner's endpoint [default: tcp://127.0.0.1:5555]")
+    add_options(p, TaskConfig, title="task (must match the learner's)")
+    p.add_argument("--edge-id", default=None,
+                   help="a stable name [default: random; under CURVE the key's name]")
+    p.add_argument("--key", type=Path, default=None, help="this edge's .key_secret file")
+    p.add_argument("--server-key", type=Path, default=None, help="the learner's server.key")
+    p.add_argument("--timeout", type=_positive(float, "--timeout"), default=10.0, metavar="S",
+                   help="seconds to wait for a reply before reconnecting [default: 10]")
+    p.add_argument("--give-up", type=_positive(float, "--give-up"), default=600.0, metavar="S",
+                   help="exit after S seconds without anything useful from the learner "
+                        "[default: 600]")
+    p.add_argument("--max-episodes", type=_positive(int, "--max-episodes"), default=None)
+    p.add_argument("--max-timesteps", type=_positive(int, "--max-timesteps"), default=4095,
+                   help="refuse policies with more SNN timesteps per action [default: 4095]")
+    p.add_argument("--max-weights", type=_positive(int, "--max-weights"), default=20_000_000,
+                   help="refuse policies with more weights [default: 20000000]")
+
+
+def _build_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
+    p.add_argument("--episodes", type=_positive(int, "--episodes"), default=10,
+                   help="episodes per policy [default: 10]")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the episodes [default: 12345]")
+    p.add_argument("--greedy", action="store_true",
                    help="take argmax actions instead of sampling softmax(β·P)")
-    e.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
-    r = sub.add_parser("render", help="play one episode of a saved SNN policy into a GIF",
-                       description="One episode of the run's SNN policy as an animated GIF "
-                                   "(camera frame, ball, reward per step) and a plot of the "
-                                   "target and camera trajectories (PanTilt: the paper's "
-                                   "Fig. 12).")
-    r.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
-    r.add_argument("--out", type=Path, default=None,
+
+def _build_render(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, help="a run directory written by `rivc train`")
+    p.add_argument("--out", type=Path, default=None,
                    help="GIF to write [default: RUN_DIR/episode.gif]")
-    r.add_argument("--plot", type=Path, default=None,
+    p.add_argument("--plot", type=Path, default=None,
                    help="trajectory plot [default: OUT with _trajectory.png]")
-    r.add_argument("--seed", type=int, default=0, help="episode seed [default: 0]")
-    r.add_argument("--greedy", action="store_true",
+    p.add_argument("--seed", type=int, default=0, help="episode seed [default: 0]")
+    p.add_argument("--greedy", action="store_true",
                    help="take argmax actions instead of sampling softmax(β·P)")
-    r.add_argument("--fps", type=float, default=8.0, help="GIF frames per second [default: 8]")
+    p.add_argument("--fps", type=_positive(float, "--fps"), default=8.0,
+                   help="GIF frames per second [default: 8]")
 
-    sv = sub.add_parser("serve", help="the learner, serving edges over the network (ZeroMQ)",
-                        description="Algorithm 1 with the samples collected by `rivc edge` "
-                                    "processes. Options as for `rivc train`.")
-    sv.add_argument("--bind", default="tcp://127.0.0.1:5555",
-                    help="ZeroMQ endpoint to listen on [default: tcp://127.0.0.1:5555]; "
-                         "anything but loopback needs --keys")
-    sv.add_argument("--keys", type=Path, default=None, metavar="DIR",
-                    help="CURVE keys made by `rivc keys DIR`: only edges listed in DIR/edges "
-                         "may connect, and all traffic is encrypted")
-    sv.add_argument("--edges", type=int, default=1, help="edges to wait for before the first "
-                                                          "iteration [default: 1]")
-    sv.add_argument("--episode-timeout", type=float, default=30.0, metavar="S",
-                    help="reassign an episode not back after S seconds [default: 30]")
-    sv.add_argument("--keep-stale", action="store_true",
-                    help="keep samples of older policy versions (default: count and drop)")
-    sv.add_argument("--max-transitions", type=int, default=100_000,
-                    help="largest sample batch accepted [default: 100000]")
-    sv.add_argument("--preset", default="cartpole-quick")
-    sv.add_argument("--out", type=Path, default=None)
-    sv.add_argument("--resume", type=Path, default=None, metavar="DIR")
-    sv.add_argument("--quiet", action="store_true")
-    _add_config_options(sv)
 
-    ed = sub.add_parser("edge", help="an edge: an environment and an SNN runtime",
-                        description="Connects to `rivc serve`, runs the episodes it is "
-                                    "assigned with the policy it is sent, sends the samples.")
-    ed.add_argument("--connect", default="tcp://127.0.0.1:5555")
-    ed.add_argument("--env", default="CartPole-v1", help="gymnasium id [default: CartPole-v1]")
-    ed.add_argument("--horizon", type=int, default=100, help="T [default: 100]")
-    ed.add_argument("--env-options", nargs="+", default=(), metavar="KEY=VALUE",
-                    help="constructor arguments of the environment (docs/tasks.md)")
-    ed.add_argument("--edge-id", default=None, help="a stable name [default: random]")
-    ed.add_argument("--key", type=Path, default=None, help="this edge's .key_secret file")
-    ed.add_argument("--server-key", type=Path, default=None, help="the learner's server.key")
-    ed.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                    help="seconds to wait for a reply before reconnecting [default: 10]")
-    ed.add_argument("--give-up", type=float, default=600.0, metavar="S",
-                    help="exit after S seconds without a learner [default: 600]")
-    ed.add_argument("--max-episodes", type=int, default=None)
-
-    k = sub.add_parser("keys", help="generate CURVE key pairs for a learner and its edges")
-    k.add_argument("dir", type=Path, help="folder to write (server.key, server.key_secret, "
+def _build_keys(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", type=Path, help="folder to write (server.key, server.key_secret, "
                                           "edges/<name>.key, <name>.key_secret)")
-    k.add_argument("--edges", nargs="+", default=["edge0"], metavar="NAME",
+    p.add_argument("--edges", nargs="+", default=["edge0"], metavar="NAME",
                    help="edge names [default: edge0]")
+    p.add_argument("--force", action="store_true", help="replace existing keys of these edges")
 
-    c = sub.add_parser("compare", help="every method on one preset over several seeds",
-                       description="The paper's method comparison: runs each (method, seed) "
-                                   "into OUT/<method>__<seed>, reusing or resuming runs already "
-                                   "there, then writes summary.md, summary.json and "
-                                   "comparison.png.")
-    c.add_argument("--preset", default="cartpole-quick", help="[default: cartpole-quick]")
-    c.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+
+def _build_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cartpole-quick", help="[default: cartpole-quick]")
+    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
                    help="methods to compare [default: all]")
-    c.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="[default: 0 1 2]")
-    c.add_argument("--iterations", type=int, default=None, help="override the preset's I")
-    c.add_argument("--out", type=Path, default=None,
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="[default: 0 1 2]")
+    p.add_argument("--iterations", type=_positive(int, "--iterations"), default=None,
+                   help="override the preset's I")
+    p.add_argument("--out", type=Path, default=None,
                    help="folder of the runs [default: runs/compare__<preset>]")
-    return parser
 
 
-def _overrides(args: argparse.Namespace) -> dict:
-    out = {}
-    for f in fields(TrainConfig):
-        v = getattr(args, f.name, None)
-        if f.name not in _SKIP and v is not None:
-            out[f.name] = tuple(v) if isinstance(v, list) else v
-    rstdp = {f.name: getattr(args, f"rstdp__{f.name}") for f in fields(RSTDPConfig)
-             if getattr(args, f"rstdp__{f.name}", None) is not None}
-    if rstdp:
-        out["rstdp"] = dataclasses.replace(RSTDPConfig(), **rstdp)
-    return out
+# ------------------------------------------------------------------------------ commands
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    from rivc.run import default_run_dir, resume, train
+def _config(args: argparse.Namespace):
+    from rivc.learn.config import TrainConfig, preset
 
-    progress = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
-    over = _overrides(args)
+    over = given(args, TrainConfig, skip=CONFIG_SKIP)
     if args.resume is not None:
         extra = sorted(set(over) - {"iterations"})
         if extra or args.out is not None:
             raise ValueError(f"--resume continues a run with its own config; cannot also set "
                              f"{extra or ['--out']} (only --iterations)")
-        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=progress)
+        return None, over
+    return preset(args.preset, **over), over
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from rivc.learn.run import default_run_dir, resume, train
+
+    cfg, over = _config(args)
+    if cfg is None:
+        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=_progress(args))
     else:
-        cfg = preset(args.preset, **over)
-        run_dir = train(cfg, args.out or default_run_dir(cfg), progress=progress)
+        run_dir = train(cfg, args.out or default_run_dir(cfg), progress=_progress(args))
     print(f"done: {run_dir}")
     return 0
 
 
-def _cmd_render(args: argparse.Namespace) -> int:
-    from rivc.render import render
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from rivc.learn.config import resolve
+    from rivc.learn.run import default_run_dir, load_config, prepare_run_dir, resume, train
+    from rivc.learn.server import NetworkCollector
+    from rivc.runtime.collector import task_spaces
 
-    if not args.fps > 0:
-        raise ValueError(f"--fps must be > 0, got {args.fps}")
-    out = args.out or Path(args.run_dir) / "episode.gif"
-    res = render(args.run_dir, out, seed=args.seed, greedy=args.greedy, plot=args.plot,
-                 fps=args.fps)
-    print(f"{res['steps']} steps, return {res['return']:.1f}: {res['gif']}"
-          + (f", {res['plot']}" if res["plot"] else ""))
+    progress = _progress(args)
+    cfg, over = _config(args)
+    if cfg is None:
+        cfg = load_config(args.resume)
+        run_dir = None
+    else:
+        cfg = resolve(cfg)
+        run_dir = prepare_run_dir(args.out or default_run_dir(cfg))  # checked before binding
+    collector = NetworkCollector(bind=args.bind, env_id=cfg.env, horizon=cfg.horizon,
+                                 spaces=task_spaces(cfg.task), keys_dir=args.keys,
+                                 max_transitions=args.max_transitions,
+                                 episode_timeout_s=args.episode_timeout,
+                                 keep_stale=args.keep_stale, log=progress,
+                                 max_frame_bytes=int(args.max_frame_mb * 2**20),
+                                 max_held=args.max_held)
+    try:
+        progress(f"learner listening on {collector.endpoint}; waiting for {args.edges} edge(s)")
+        collector.wait_for_edges(args.edges)
+    except BaseException:
+        collector.close()
+        raise
+    if run_dir is None:
+        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=progress,
+                         collector=collector)
+    else:
+        run_dir = train(cfg, run_dir, progress=progress, collector=collector)
+    print(f"done: {run_dir}")
+    return 0
+
+
+def _cmd_edge(args: argparse.Namespace) -> int:
+    from rivc.protocol import check_endpoint
+    from rivc.runtime.edge import Edge, EdgeError, RuntimeLimits
+
+    task = TaskConfig(**given(args, TaskConfig))
+    check_endpoint(args.connect, bind=False)
+    edge = Edge(connect=args.connect, env_id=task.env, horizon=task.horizon,
+                edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
+                timeout_s=args.timeout, log=lambda s: print(s, flush=True),
+                env_options=task.env_options,
+                limits=RuntimeLimits(max_timesteps=args.max_timesteps,
+                                     max_weights=args.max_weights))
+    try:
+        n = edge.run(max_episodes=args.max_episodes, reconnect_s=args.give_up)
+    except TimeoutError as e:
+        print(f"rivc edge: {e}; stopping after {edge.episodes_done} episodes", flush=True)
+        return 0
+    except EdgeError as e:
+        print(f"rivc edge: error: {e}", file=sys.stderr, flush=True)
+        return 1
+    finally:
+        edge.close()
+    print(f"edge {edge.edge_id}: {n} episodes")
     return 0
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from rivc.evaluate import evaluate
+    from rivc.learn.evaluate import evaluate
 
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
     res = evaluate(args.run_dir, episodes=args.episodes, seed=args.seed, greedy=args.greedy)
     if args.json:
         print(json.dumps(res))
@@ -234,91 +264,105 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from rivc.render import render
+
+    out = args.out or Path(args.run_dir) / "episode.gif"
+    res = render(args.run_dir, out, seed=args.seed, greedy=args.greedy, plot=args.plot,
+                 fps=args.fps)
+    print(f"{res['steps']} steps, return {res['return']:.1f}: {res['gif']}"
+          + (f", {res['plot']}" if res["plot"] else ""))
+    return 0
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from rivc.experiments.compare import default_methods, run_all
 
-    methods = args.methods or default_methods()
-    over = {} if args.iterations is None else {"iterations": args.iterations}
-    run_all(preset_name=args.preset, methods=methods, seeds=args.seeds,
-            out=args.out or Path("runs") / f"compare__{args.preset}", overrides=over,
-            progress=lambda s: print(s, flush=True))
     out = args.out or Path("runs") / f"compare__{args.preset}"
+    over = {} if args.iterations is None else {"iterations": args.iterations}
+    run_all(preset_name=args.preset, methods=args.methods or default_methods(), seeds=args.seeds,
+            out=out, overrides=over, progress=lambda s: print(s, flush=True))
     print((out / "summary.md").read_text())
     return 0
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    from rivc.edge.learner import NetworkCollector
-    from rivc.run import default_run_dir, load_config, resume, train
-
-    progress = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
-    over = _overrides(args)
-    cfg = load_config(args.resume) if args.resume else preset(args.preset, **over)
-    collector = NetworkCollector(bind=args.bind, env_id=cfg.env, horizon=cfg.horizon,
-                                 keys_dir=args.keys, max_transitions=args.max_transitions,
-                                 episode_timeout_s=args.episode_timeout,
-                                 keep_stale=args.keep_stale, log=progress)
-    progress(f"learner listening on {collector.endpoint}; waiting for {args.edges} edge(s)")
-    collector.wait_for_edges(args.edges)
-    if args.resume:
-        run_dir = resume(args.resume, iterations=over.get("iterations"), progress=progress,
-                         collector=collector)
-    else:
-        run_dir = train(cfg, args.out or default_run_dir(cfg), progress=progress,
-                        collector=collector)
-    print(f"done: {run_dir}")
-    return 0
-
-
-def _cmd_edge(args: argparse.Namespace) -> int:
-    from rivc.edge.client import Edge
-
-    edge = Edge(connect=args.connect, env_id=args.env, horizon=args.horizon,
-                edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
-                timeout_s=args.timeout, log=lambda s: print(s, flush=True),
-                env_options=args.env_options)
-    try:
-        n = edge.run(max_episodes=args.max_episodes, reconnect_s=args.give_up)
-    except TimeoutError as e:
-        print(f"rivc edge: {e}; stopping after {edge.episodes_done} episodes", flush=True)
-        return 0
-    finally:
-        edge.close()
-    print(f"edge {edge.edge_id}: {n} episodes")
-    return 0
-
-
 def _cmd_keys(args: argparse.Namespace) -> int:
-    import shutil
-
-    import zmq.auth
+    from rivc.keys import create_keys
 
     d = args.dir
-    (d / "edges").mkdir(parents=True, exist_ok=True)
-    zmq.auth.create_certificates(str(d), "server")
-    for name in args.edges:
-        public, secret = zmq.auth.create_certificates(str(d), name)
-        shutil.move(public, d / "edges" / f"{name}.key")
-        print(f"edge {name}: give it {secret} and {d / 'server.key'}")
+    for secret in create_keys(d, args.edges, force=args.force):
+        print(f"edge {secret.name.split('.key')[0]}: give it {secret} and {d / 'server.key'}")
     print(f"learner: rivc serve --keys {d}  (accepts the public keys in {d / 'edges'})")
     return 0
 
 
-_COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "render": _cmd_render,
-             "compare": _cmd_compare,
-             "serve": _cmd_serve, "edge": _cmd_edge, "keys": _cmd_keys}
+def _cmd_robot(args: argparse.Namespace) -> int:
+    from rivc.envs.robot.bench import run
+
+    return run(args)
+
+
+def _build_robot(sub) -> None:
+    from rivc.envs.robot.bench import add_robot_parser
+
+    add_robot_parser(sub)
+
+
+COMMANDS: dict[str, tuple[str, str, Callable, Callable]] = {
+    "train": ("train a policy (default: the cartpole-quick preset)",
+              "Run Algorithm 1; every sample is collected by the SNN.", _build_train, _cmd_train),
+    "eval": ("run a saved SNN (and its QNN) policy for N episodes",
+             "Episodes with the run's saved SNN and QNN policies, the rewards of each, and the "
+             "argmax agreement on the SNN's states.", _build_eval, _cmd_eval),
+    "render": ("play one episode of a saved SNN policy into a GIF",
+               "One episode of the run's SNN policy as an animated GIF (camera frame, ball, "
+               "reward per step) and a plot of the target and camera trajectories (PanTilt: "
+               "the paper's Fig. 12).", _build_render, _cmd_render),
+    "serve": ("the learner, serving edges over the network (ZeroMQ)",
+              "Algorithm 1 with the samples collected by `rivc edge` processes. Options as for "
+              "`rivc train`.", _build_serve, _cmd_serve),
+    "edge": ("an edge: an environment and an SNN runtime",
+             "Connects to `rivc serve`, runs the episodes it is assigned with the policy it is "
+             "sent, sends the samples.", _build_edge, _cmd_edge),
+    "keys": ("generate CURVE key pairs for a learner and its edges",
+             "Key pairs written like ssh's: secrets 0600, folders 0700 (docs/network.md).",
+             _build_keys, _cmd_keys),
+    "compare": ("every method on one preset over several seeds",
+                "The paper's method comparison: runs each (method, seed) into "
+                "OUT/<method>__<seed>, reusing or resuming runs already there, then writes "
+                "summary.md, summary.json and comparison.png.", _build_compare, _cmd_compare),
+    "robot": ("bench commands for the real pan/tilt robot (docs/robot.md)", "", None, _cmd_robot),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser, with the options of ``command`` only (all commands are listed)."""
+    parser = argparse.ArgumentParser(
+        prog="rivc", description="Robust Iterative Value Conversion: train SNN policies by deep "
+                                 "RL, collect their samples on edges, deploy them to chips.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_, desc, build, _) in COMMANDS.items():
+        if name == "robot" and command == "robot":
+            _build_robot(sub)
+            continue
+        p = sub.add_parser(name, help=help_, description=desc or help_)
+        if name == command and build is not None:
+            build(p)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
+    command = argv[0] if argv and argv[0] in COMMANDS else None
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
+    run = COMMANDS[args.command][3]
     try:
-        return _COMMANDS[args.command](args)
-    except ValueError as e:
+        return run(args)
+    except (ValueError, OSError) as e:
         print(f"rivc {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -19,9 +19,10 @@ import numpy as np
 import torch
 
 from rivc.envs import make_env
-from rivc.evaluate import load_run
 from rivc.io import atomic_write_bytes
-from rivc.loop import SoftmaxPolicy, derive_seed
+from rivc.learn.evaluate import load_run
+from rivc.runtime.sampler import SoftmaxPolicy
+from rivc.seeding import STREAM_RENDER, derive_seed
 
 SCALE = 4
 """Camera frames are drawn enlarged SCALE times."""
@@ -121,7 +122,7 @@ def play_episode(run_dir: Path, *, seed: int = 0, greedy: bool = False) -> tuple
     env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options,
                    render_mode=None if own_drawing else "rgb_array")
     policy = SoftmaxPolicy(snn, beta=cfg.beta, greedy=greedy,
-                           episode_seeds=[derive_seed(seed, 7)])
+                           episode_seeds=[derive_seed(seed, STREAM_RENDER)])
     ep = Episode()
     obs, info = env.reset(seed=seed)
     ep.infos.append(_with_state(env, info))

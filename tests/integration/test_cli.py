@@ -5,10 +5,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from rivc.config import preset
-from rivc.data.buffer import ReplayBuffer
-from rivc.run import latest_checkpoint, read_metrics, resume, train
-from rivc.snn import SNN
+from rivc.learn.buffer import ReplayBuffer
+from rivc.learn.config import preset
+from rivc.learn.run import latest_checkpoint, read_metrics, resume, train
+from rivc.runtime.snn import SNN
 
 METRIC_KEYS = {"iteration", "reward_mean", "reward_std", "agreement", "loss", "collect_s",
                "convert_s", "update_s", "grad_steps", "samples"}
@@ -87,11 +87,18 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--bits", "0"], "bits must be an integer in 1..32 (32 = float), got 0"),
+    (["--bits", "0"], "bits must be in [1, 32], got 0"),
     (["--bits", "40"], "got 40"),
-    (["--sigma", "0"], "sigma must be a finite number > 0, got 0.0"),
+    (["--sigma", "0"], "sigma must be in (0, 1000], got 0.0"),
+    (["--sigma", "2.5"], "sigma must be a whole number for the quantized methods, got 2.5"),
     (["--alpha", "1.5"], "alpha must be in [0, 1], got 1.5"),
-    (["--beta", "-1"], "beta must be a finite number > 0, got -1.0"),
+    (["--beta", "-1"], "beta must be in (0, 10000], got -1.0"),
+    (["--beta", "1e308"], "beta must be in (0, 10000], got 1e+308"),
+    (["--timesteps", "1e12"], "expected an integer, got '1e12'"),
+    (["--timesteps", "100000"], "timesteps must be in [1, 4095], got 100000"),
+    (["--epochs", "1000000000000"], "epochs must be in [1, 1e+06], got 1000000000000"),
+    (["--device", "cuda:99"], "device cuda:99 is not available"),
+    (["--seed", "-1"], "seed must be in [0, 9.22337e+18], got -1"),
     (["--preset", "huge"], "unknown preset 'huge'"),
     (["--neuron", "lif"], "neuron must be one of ('paper', 'rate-exact'), got 'lif'"),
 ])
@@ -122,3 +129,36 @@ def test_existing_run_is_not_overwritten(rivc, tmp_path):
 def test_eval_of_a_folder_without_a_run(rivc, tmp_path):
     proc = rivc("eval", tmp_path, check=False)
     assert proc.returncode != 0 and "not a run directory" in proc.stderr
+
+
+def test_resume_falls_back_past_a_damaged_checkpoint(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "2", "--out", out, "--quiet")
+    newest = latest_checkpoint(out)
+    (newest / "theta_f.safetensors").write_bytes(b"\x00" * 10)  # truncated
+    proc = rivc("train", "--resume", out, "--iterations", "3")
+    assert "checkpoint iter_0001 is damaged, trying an older one" in proc.stdout
+    assert [r["iteration"] for r in read_metrics(out)] == [0, 1, 2]
+
+
+def test_resume_never_rewrites_metrics_from_bad_state(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "2", "--out", out, "--quiet")
+    before = (out / "metrics.jsonl").read_text()
+    for ckpt in (out / "checkpoints").glob("iter_*"):
+        (ckpt / "state.json").write_text('{"iteration": -5}')
+    proc = rivc("train", "--resume", out, "--iterations", "3", check=False)
+    assert proc.returncode != 0 and "no intact checkpoint" in proc.stderr
+    assert (out / "metrics.jsonl").read_text() == before
+
+
+def test_a_torn_metrics_line_is_repaired_on_resume(rivc, tmp_path):
+    out = tmp_path / "run"
+    rivc("train", "--preset", "tiny", "--iterations", "2", "--out", out, "--quiet")
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 2, "rew')
+    rivc("train", "--resume", out, "--iterations", "3", "--quiet")
+    assert [r["iteration"] for r in read_metrics(out)] == [0, 1, 2]
+    (out / "metrics.jsonl").write_text('{"iteration": 0}\nnot json\n{"iteration": 1}\n')
+    proc = rivc("train", "--resume", out, "--iterations", "4", check=False)
+    assert proc.returncode != 0 and "metrics.jsonl: line 2" in proc.stderr

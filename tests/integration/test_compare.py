@@ -1,6 +1,6 @@
 import json
 
-from rivc.run import read_metrics
+from rivc.learn.run import read_metrics
 
 
 def test_compare_runs_every_method_through_the_same_loop(rivc, tmp_path):

@@ -5,8 +5,8 @@ import pytest
 from PIL import Image
 from safetensors.torch import load_file
 
-from rivc.run import latest_checkpoint, read_metrics
-from rivc.snn import SNN
+from rivc.learn.run import latest_checkpoint, read_metrics
+from rivc.runtime.snn import SNN
 
 TINY_IMAGE = ("--preset", "tiny", "--convs", "4x8s4", "4x4s2", "--hidden", "16",
               "--episodes", "2", "--epochs", "1", "--reward-scale", "0.02")

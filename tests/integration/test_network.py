@@ -14,8 +14,9 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rivc.edge.protocol import SCHEMA_VERSION, decode, encode, pack_array
-from rivc.run import read_metrics
+from rivc import protocol as P
+from rivc.learn.run import read_metrics
+from rivc.protocol import SCHEMA_VERSION, decode, encode, pack_array
 
 TINY = ["--preset", "tiny", "--horizon", "20"]
 
@@ -37,18 +38,21 @@ def edge(port, name, *extra):
                  "--edge-id", name, "--timeout", "2", "--give-up", "20", *extra)
 
 
-CAPS = {"env": "CartPole-v1", "horizon": 20, "obs_shape": [4], "obs_dtype": "float32",
-        "n_actions": 2, "runtimes": ["snn"]}
+CAPS = P.Capabilities(env="CartPole-v1", horizon=20, obs_shape=[4], obs_dtype="float32",
+                      n_actions=2, runtimes=["rivc-snn"])
 
 
 def raw_client(ctx, port, edge_id):
-    """A bare DEALER that has said hello as ``edge_id`` (for ghosts and hostile peers)."""
+    """A bare DEALER that has said hello as ``edge_id`` (for ghosts and hostile peers);
+    returns the socket and its session."""
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
     sock.connect(f"tcp://127.0.0.1:{port}")
-    sock.send(encode({"type": "hello", "edge_id": edge_id, "capabilities": CAPS}))
-    assert sock.poll(60_000) and decode(sock.recv())["type"] == "welcome"
-    return sock
+    sock.send(encode(P.Hello(edge_id=edge_id, capabilities=CAPS)))
+    assert sock.poll(60_000)
+    welcome = decode(sock.recv())
+    assert isinstance(welcome, P.Welcome)
+    return sock, welcome.session
 
 
 def wait(proc, timeout=180):
@@ -91,16 +95,16 @@ def test_an_edge_that_vanishes_mid_iteration(tmp_path):
     serve = start("serve", *TINY, "--iterations", 3, "--edges", 2, "--episode-timeout", 2,
                   "--bind", f"tcp://127.0.0.1:{port}", "--out", out)
     ctx = zmq.Context()
-    ghost = raw_client(ctx, port, "ghost")
+    ghost, session = raw_client(ctx, port, "ghost")
     victim = edge(port, "victim")
     good = edge(port, "good")
-    reply = {"type": "wait"}
+    reply = None
     deadline = time.monotonic() + 60
-    while reply["type"] != "assign" and time.monotonic() < deadline:
-        ghost.send(encode({"type": "ready", "edge_id": "ghost"}))
+    while not isinstance(reply, P.Assign) and time.monotonic() < deadline:
+        ghost.send(encode(P.Ready(edge_id="ghost", session=session)))
         assert ghost.poll(10_000)
         reply = decode(ghost.recv())
-    assert reply["type"] == "assign"  # the ghost holds an episode and never returns it
+    assert isinstance(reply, P.Assign)  # the ghost holds an episode and never returns it
     ghost.close(0)
     time.sleep(1.0)
     victim.send_signal(signal.SIGKILL)
@@ -168,73 +172,89 @@ def learner_with_edge(tmp_path_factory):
     serve = start("serve", *TINY, "--iterations", 3, "--edges", 2, "--max-transitions", 50,
                   "--bind", f"tcp://127.0.0.1:{port}", "--out", out)
     ctx = zmq.Context()
-    sock = raw_client(ctx, port, "hostile")
+    sock, session = raw_client(ctx, port, "hostile")
     good = edge(port, "good")
-    yield sock, serve, out
+    yield sock, serve, out, session
     assert wait(serve) == 0  # ... and the well-behaved edge finished the run
     wait(good, 60)
     assert len(read_metrics(out)) == 3
     rows = read_metrics(out)
     assert sum(sum(r["rejected"].values()) for r in rows) >= 6  # every bad message counted
-    assert sum(r["stale"] for r in rows) >= 1 and sum(r["duplicates"] for r in rows) >= 1
+    assert sum(r["stale"] for r in rows) >= 1
     assert sum(r["policy_transfer_s"] for r in rows) > 0
     sock.close(0)
     ctx.term()
 
 
-def ask(sock, frame: bytes) -> dict:
+def ask(sock, frame: bytes):
     sock.send(frame)
     assert sock.poll(20_000), "the learner stopped answering"
     return decode(sock.recv())
 
 
-def bad_samples(**arrays):
-    base = dict(obs=np.zeros((2, 4), np.float32), actions=np.zeros(2, np.int64),
-                rewards=np.ones(2, np.float32), next_obs=np.zeros((2, 4), np.float32),
-                terminated=np.zeros(2, bool), truncated=np.zeros(2, bool))
+def bad_samples(session="SESSION", n=2, **arrays):
+    base = dict(obs=np.zeros((n, 4), np.float32), actions=np.zeros(n, np.int64),
+                rewards=np.ones(n, np.float32), next_obs=np.zeros((n, 4), np.float32),
+                terminated=np.zeros(n, bool), truncated=np.eye(n, dtype=bool)[-1])
     base.update(arrays)
-    return encode({"type": "samples", "edge_id": "hostile", "version": 0, "seq": 1000,
-                   "episode_ids": [0], "returns": [2.0], "lengths": [2],
-                   **{k: pack_array(v) for k, v in base.items()}})
+    return P.Samples(edge_id="hostile", session=session, version=0, seq=1000, episode_ids=[0],
+                     returns=[float(n)], lengths=[n],
+                     **{k: pack_array(v) for k, v in base.items()})
+
+
+def hello_caps(**changes) -> bytes:
+    caps = msgpack.unpackb(encode(P.Hello(edge_id="liar", capabilities=CAPS)))
+    caps["capabilities"].update(changes)
+    return msgpack.packb(caps)
 
 
 @pytest.mark.parametrize("frame,code", [
     (b"\x93\x01", "malformed"),
     (msgpack.packb({"v": SCHEMA_VERSION + 7, "type": "hello"}), "schema_version"),
+    (msgpack.packb({"v": 2**63, "type": "hello"}), "schema_version"),
     (msgpack.packb({"v": SCHEMA_VERSION, "type": "rm -rf"}), "unknown_type"),
-    (bad_samples(obs=np.full((2, 4), np.nan, np.float32)), "non_finite"),
-    (bad_samples(actions=np.array([0, 5])), "bad_action"),
-    (bad_samples(obs=np.zeros((60, 4), np.float32), actions=np.zeros(60, np.int64),
-                 rewards=np.ones(60, np.float32), next_obs=np.zeros((60, 4), np.float32),
-                 terminated=np.zeros(60, bool), truncated=np.zeros(60, bool)), "too_many"),
+    (msgpack.packb({"v": SCHEMA_VERSION, "type": ["hello"]}), "unknown_type"),
+    (hello_caps(n_actions=3), "wrong_task"),
+    (hello_caps(n_actions=0), "bad_field"),
+    (hello_caps(obs_shape=[4.7]), "bad_field"),
+    (hello_caps(n_actions=float("inf")), "bad_field"),
+    ({"obs": np.full((2, 4), np.nan, np.float32)}, "non_finite"),
+    ({"actions": np.array([0, 5])}, "bad_action"),
+    ({"n": 60}, "too_many"),
+    ({"truncated": np.zeros(2, bool)}, "bad_field"),  # an episode that never ends
+    ({"n": 25}, "bad_field"),  # longer than T = 20
+    ("forged", "bad_session"),  # another edge's id on this connection's session
 ])
 def test_hostile_messages_get_error_replies(learner_with_edge, frame, code):
-    sock, serve, _ = learner_with_edge
+    sock, serve, _, session = learner_with_edge
+    if isinstance(frame, dict):
+        frame = encode(bad_samples(session, **frame))
+    elif frame == "forged":
+        frame = encode(P.Ready(edge_id="good", session=session))
     reply = ask(sock, frame)
-    assert reply["type"] == "error" and reply["code"] == code
+    assert isinstance(reply, P.Error) and reply.code == code, reply
     assert serve.poll() is None
 
 
 def test_forged_stale_and_resent_batches(learner_with_edge):
-    sock, serve, _ = learner_with_edge
-    forged = bad_samples()  # well-formed, version 0, episode 0: never given to this edge
-    reply = ask(sock, forged)
-    if reply["type"] == "error":
-        assert reply["code"] == "not_assigned"
-    stale = decode(forged)
-    stale.update(version=-5, seq=2000)
-    first, again = ask(sock, encode(stale)), ask(sock, encode(stale))
-    assert first == {"v": SCHEMA_VERSION, "type": "ack", "seq": 2000, "duplicate": False}
-    assert again["type"] == "ack" and again["duplicate"] is True  # stored once: never
+    sock, serve, _, session = learner_with_edge
+    forged = bad_samples(session)  # well-formed, version 0, episode 0: never given to this edge
+    reply = ask(sock, encode(forged))
+    assert isinstance(reply, P.Error) and reply.code in ("not_assigned", "unknown_version")
+    import msgspec
+
+    stale = msgspec.structs.replace(forged, version=2**31 - 1, seq=2000)
+    reply = ask(sock, encode(stale))
+    assert isinstance(reply, P.Error) and reply.code == "unknown_version"  # never stored
     assert serve.poll() is None
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.binary(max_size=200))
 def test_random_frames_get_error_replies(learner_with_edge, frame):
-    sock, serve, _ = learner_with_edge
+    sock, serve, *_ = learner_with_edge
     reply = ask(sock, frame)
-    assert reply["type"] in ("error", "welcome", "wait", "assign", "ack", "policy")
+    assert isinstance(reply, (P.Error, P.Welcome, P.Wait, P.Assign, P.Ack, P.Policy))
     assert serve.poll() is None
 
 

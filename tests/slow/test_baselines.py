@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rivc.config import preset
-from rivc.run import read_metrics, train
+from rivc.learn.config import preset
+from rivc.learn.run import read_metrics, train
 
 pytestmark = pytest.mark.slow
 

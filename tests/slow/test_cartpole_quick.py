@@ -3,8 +3,8 @@ iteration's episodes reaches 90 of 100 (docs/presets.md has the seeds it was tun
 
 import pytest
 
-from rivc.config import preset
-from rivc.run import read_metrics, train
+from rivc.learn.config import preset
+from rivc.learn.run import read_metrics, train
 
 pytestmark = pytest.mark.slow
 

@@ -2,9 +2,9 @@
 
 import pytest
 
-from rivc.config import preset
 from rivc.envs.baselines import reference_returns
-from rivc.run import read_metrics, train
+from rivc.learn.config import preset
+from rivc.learn.run import read_metrics, train
 
 pytestmark = pytest.mark.slow
 

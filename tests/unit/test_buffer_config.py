@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from rivc.config import PRESETS, TrainConfig, preset
-from rivc.data.buffer import ReplayBuffer, Transitions
+from rivc.learn.buffer import ReplayBuffer
+from rivc.learn.config import PRESETS, TrainConfig, preset
+from rivc.transitions import Transitions
 
 
 def batch(start, n):
@@ -41,17 +42,17 @@ def test_presets():
 
 
 @pytest.mark.parametrize("kw,msg", [
-    ({"bits": 0}, "bits must be an integer in 1..32 .*got 0"),
-    ({"bits": 64}, "bits must be an integer in 1..32 .*got 64"),
-    ({"sigma": 0.0}, "sigma must be a finite number > 0, got 0.0"),
-    ({"sigma": -1.0}, "sigma must be a finite number > 0, got -1.0"),
+    ({"bits": 0}, r"bits must be in \[1, 32\], got 0"),
+    ({"bits": 64}, r"bits must be in \[1, 32\], got 64"),
+    ({"sigma": 0.0}, r"sigma must be in \(0, 1000\], got 0.0"),
+    ({"sigma": -1.0}, r"sigma must be in \(0, 1000\], got -1.0"),
     ({"alpha": 1.2}, r"alpha must be in \[0, 1\], got 1.2"),
     ({"alpha": -0.1}, r"alpha must be in \[0, 1\], got -0.1"),
-    ({"beta": 0.0}, "beta must be a finite number > 0, got 0.0"),
+    ({"beta": 0.0}, r"beta must be in \(0, 10000\], got 0.0"),
     ({"gamma": 2.0}, r"gamma must be in \[0, 1\], got 2.0"),
     ({"neuron": "lif"}, "neuron must be one of .*got 'lif'"),
     ({"profile": "loihi"}, "profile must be one of .*got 'loihi'"),
-    ({"epochs": 0}, "epochs must be a positive integer, got 0"),
+    ({"epochs": 0}, r"epochs must be in \[1, 1e\+06\], got 0"),
     ({"hidden": ()}, "hidden must be one or more"),
     ({"method": "ppo"}, "method must be one of .*got 'ppo'"),
 ])

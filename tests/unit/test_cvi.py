@@ -3,7 +3,8 @@ import math
 import pytest
 import torch
 
-from rivc.algos.cvi import cvi_targets, dqn_targets, mellowmax, softmax_policy
+from rivc.learn.cvi import cvi_targets, dqn_targets, mellowmax
+from rivc.runtime.sampler import softmax_policy
 
 # A 2-state, 2-action MDP, with the target network's values
 #   P(s0; θ⁻) = [1, 2],  P(s1; θ⁻) = [0, 4]

@@ -2,18 +2,22 @@ import numpy as np
 import pytest
 import torch
 
-from rivc.algos.methods import METHODS, get_method
-from rivc.config import preset
-from rivc.data.buffer import Transitions
-from rivc.loop import Learner, LocalCollector, compute_targets
-from rivc.nets import mlp
-from rivc.quant import FLOAT_BITS
-from rivc.snn import FPNN, SNN, layer_scales, normalize
+from rivc.learn.config import preset, resolve
+from rivc.learn.convert import fpnn_runtime
+from rivc.learn.learners import GradientLearner, compute_targets
+from rivc.learn.methods import METHODS, get_method
+from rivc.learn.nets import mlp
+from rivc.learn.normalize import layer_scales, normalize
+from rivc.learn.quant import FLOAT_BITS
+from rivc.runtime.collector import LocalCollector, TaskSpaces
+from rivc.runtime.fpnn import FPNN
+from rivc.runtime.snn import SNN
+from rivc.transitions import Transitions
 
 
 def learner(method, **kw):
     cfg = preset("tiny", method=method, **kw)
-    return Learner(cfg, obs_shape=(4,), n_actions=2)
+    return GradientLearner(resolve(cfg), spaces=TaskSpaces((4,), "float32", 2))
 
 
 def test_every_method_has_a_name_and_is_selectable():
@@ -53,11 +57,11 @@ def test_fpnn_cvi_bias_breaks_homogeneity_and_reaches_runtime_and_snn():
         s = torch.randn(16, 4)
         torch.testing.assert_close(plain(3.0 * s), 3.0 * plain(s), rtol=1e-5, atol=1e-5)
         assert not torch.allclose(biased(3.0 * s), 3.0 * biased(s), rtol=1e-3, atol=1e-3)
-        torch.testing.assert_close(FPNN.from_net(biased)(s), biased(s), rtol=0, atol=0)
+        torch.testing.assert_close(fpnn_runtime(biased)(s), biased(s), rtol=0, atol=0)
         snn = normalize(biased, s, timesteps=15)
         assert snn.input_bias and snn.layers[0].weight.shape[1] == 5
         assert SNN.from_bytes(snn.to_bytes()).input_bias
-        assert FPNN.from_bytes(FPNN.from_net(biased).to_bytes()).input_bias
+        assert FPNN.from_bytes(fpnn_runtime(biased).to_bytes()).input_bias
 
 
 # D holds one transition (s0, a=0, r=1, s1); the expected target is written out from the
@@ -95,7 +99,8 @@ def test_which_target(method):
                                             ("fpnn-cvi", FPNN)])
 def test_who_samples(method, runtime):
     lr = learner(method)
-    artifact, snn = lr.policy(0)
+    artifact = lr.policy(0)
+    snn = lr.snn()
     assert isinstance(artifact.runtime, runtime) and isinstance(snn, SNN)
     # the collected actions are the runtime's own: with a huge β sampling is its argmax
     col = LocalCollector(env_id="CartPole-v1", horizon=20, n_envs=2)
@@ -110,7 +115,7 @@ def test_who_samples(method, runtime):
 def test_fpnn_runtime_equals_the_network():
     lr = learner("fpnn-cvi")
     x = torch.randn(16, 4)
-    torch.testing.assert_close(FPNN.from_net(lr.qnet)(x), lr.qnet(x).detach(), rtol=0, atol=1e-6)
+    torch.testing.assert_close(fpnn_runtime(lr.qnet)(x), lr.qnet(x).detach(), rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["rivc-no-quant", "drl2snn"])

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from rivc.nets import mlp
-from rivc.quant import QLinear, grid_steps, quantize_weight, relu_q, round_ste
+from rivc.learn.nets import mlp
+from rivc.learn.quant import QLinear, grid_steps, quantize_weight, relu_q, round_ste
 
 
 def reference_q(w: torch.Tensor, bits: int) -> torch.Tensor:
-    """SPEC §2 written out with plain autograd ops: 2·F_k(tanh(w)/(2 max|tanh|) + ½) − 1."""
+    """docs/method.md §2 with plain autograd ops: 2·F_k(tanh(w)/(2 max|tanh|) + ½) − 1."""
     n = 2**bits - 1
     t = torch.tanh(w)
     u = t / (2 * t.abs().max()) + 0.5

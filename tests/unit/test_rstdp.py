@@ -4,18 +4,18 @@ import numpy as np
 import pytest
 import torch
 
-from rivc.algos.rstdp import (
+from rivc.learn.config import preset, resolve
+from rivc.learn.learners import RSTDPLearner, Update, make_learner
+from rivc.learn.rstdp import (
     RSTDPConfig,
-    RSTDPNet,
     decay,
-    grf_rates,
     modulated_eligibility,
     returns_to_go,
     rstdp_step,
     stdp_eligibility,
 )
-from rivc.config import preset
-from rivc.loop import RSTDPLearner, make_learner
+from rivc.runtime.collector import LocalCollector, TaskSpaces
+from rivc.runtime.rstdp_net import RSTDPNet, grf_rates
 
 
 def test_two_neuron_update_by_hand():
@@ -81,15 +81,14 @@ def test_network_is_an_snn_with_integer_spike_counts():
 
 def test_learner_updates_weights_without_backprop():
     cfg = preset("tiny", method="r-stdp", episodes=3)
-    lr = make_learner(cfg, obs_shape=(4,), n_actions=2)
-    assert isinstance(lr, RSTDPLearner) and lr.opt is None
-    from rivc.loop import LocalCollector
+    lr = make_learner(resolve(cfg), spaces=TaskSpaces((4,), "float32", 2))
+    assert isinstance(lr, RSTDPLearner) and lr.agreement(np.zeros((1, 4))) is None
 
-    art, _ = lr.policy(0)
+    art = lr.policy(0)
     lr.buffer.add(LocalCollector(env_id="CartPole-v1", horizon=20, n_envs=3)
                   .collect(art, n_episodes=3).transitions)
     before = lr.net.weight.clone()
-    assert lr.update(0) == (None, 1)
+    assert lr.update(0) == Update(loss=None, steps=1)
     assert not torch.equal(before, lr.net.weight)
     torch.testing.assert_close(lr.net.weight.sum(1), before.sum(1))  # scaling
 

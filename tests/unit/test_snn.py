@@ -1,10 +1,11 @@
 import pytest
 import torch
 
-from rivc.nets import mlp
-from rivc.quant import activation_levels, relu_q
-from rivc.snn import SNN, SNNLayer, agreement_rate, convert
-from rivc.snn.simulate import first_layer_cumulative, if_layer
+from rivc.learn.convert import agreement_rate, convert
+from rivc.learn.nets import mlp
+from rivc.learn.quant import activation_levels, relu_q
+from rivc.runtime.simulate import first_layer_cumulative, if_layer
+from rivc.runtime.snn import SNN, SNNLayer
 
 
 @pytest.mark.parametrize("bits", [1, 2, 3, 4, 5, 8])
@@ -180,7 +181,7 @@ def visual_servo_states(n=64, seed=0):
 def test_rate_exact_counts_equal_qnn_levels_single_conv_layer(bits, input_bias):
     """One convolution on uint8 frames (scaled by 1/255, optionally with a constant channel):
     the spike count of every neuron is its QNN activation level, exactly."""
-    from rivc.nets import cnn
+    from rivc.learn.nets import cnn
 
     torch.manual_seed(bits)
     net = cnn((3, 84, 84), 7, convs=((8, 7, 2),), hidden=(), bits=bits, input_scale=1 / 255,
@@ -227,7 +228,7 @@ def test_cnn_snn_keeps_the_qnn_argmax_on_most_states():
     trained RIVC networks, whose gaps the GIO widens, are what the paper's >80% is about)."""
     import numpy as np
 
-    from rivc.nets import cnn, parse_convs
+    from rivc.learn.nets import cnn, parse_convs
 
     x = diverse_visual_servo_states(64)
     rates = []
@@ -242,7 +243,7 @@ def test_cnn_snn_keeps_the_qnn_argmax_on_most_states():
 
 
 def test_paper_cnn_layout():
-    from rivc.nets import cnn
+    from rivc.learn.nets import cnn
 
     net = cnn((3, 84, 84), 7, bits=4, input_scale=1 / 255)
     assert [tuple(la.weight.shape) for la in net.layers] == [
@@ -259,9 +260,9 @@ def test_chunked_simulation_equals_one_observation_at_a_time(monkeypatch):
     so the result must be bit-identical whatever the chunk size."""
     import importlib
 
-    from rivc.nets import cnn, parse_convs
+    from rivc.learn.nets import cnn, parse_convs
 
-    sim = importlib.import_module("rivc.snn.simulate")
+    sim = importlib.import_module("rivc.runtime.simulate")
     torch.manual_seed(1)
     net = cnn((3, 84, 84), 7, convs=parse_convs(("8x8s4", "16x4s2")), hidden=(64,), bits=4,
               input_scale=1 / 255)

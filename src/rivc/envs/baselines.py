@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from rivc.envs.registry import make_env
+from rivc.seeding import derive_seed, episode_seeds
 
 STILL_ACTION: dict[str, int] = {"VisualServo-v0": 3, "PanTilt-v0": 8}
 """The action that does not move the camera, per task."""
@@ -18,10 +19,10 @@ STILL_ACTION: dict[str, int] = {"VisualServo-v0": 3, "PanTilt-v0": 8}
 def reference_returns(env_id: str, *, horizon: int, episodes: int = 20, seed: int = 0,
                       options=()) -> dict[str, dict[str, float]]:
     """Mean and std of the episode return of ``random`` and (where the task has one) ``still``
-    over ``episodes`` episodes (reset seeds and random actions from ``seed``)."""
+    over ``episodes`` episodes (reset seeds from the episode-seed rule, :mod:`rivc.seeding`)."""
     env = make_env(env_id, horizon=horizon, options=options)
-    rng = np.random.default_rng(seed)
-    resets = rng.integers(0, 2**31 - 1, size=episodes)
+    resets, action_seeds = episode_seeds(derive_seed(seed), episodes)
+    rng = np.random.default_rng(action_seeds[0] if action_seeds else 0)
     out = {}
     policies = {"random": lambda: int(rng.integers(env.action_space.n))}
     if env_id in STILL_ACTION:

@@ -1,4 +1,4 @@
-"""``PanTilt-v0``: the paper's real-robot task in simulation (paper §5.3, SPEC §6).
+"""``PanTilt-v0``: the paper's real-robot task in simulation (paper §5.3, docs/method.md §6).
 
 Geometry (angles in degrees, x right, y up, z forward): a pinhole camera on a pan/tilt pair
 sits at the origin. Its optical axis points along ``d(pan, tilt)``, where

@@ -1,6 +1,6 @@
 """``make_env(env_id, horizon)``: a gymnasium environment capped at T steps (truncation).
 
-Observations reach the network's first layer unquantized (SPEC §2), but the first layer's
+Observations reach the network's first layer unquantized (docs/method.md §2), but the first layer's
 weights are ``Q(W) ∈ [−1, 1]`` and ReLU^q clips at 1, so the input's scale sets how many
 activation levels a state can reach. Tasks listed in :data:`OBS_SCALE` are divided by a fixed
 per-dimension scale at the edge, before anything sees them (the transitions carry the scaled
@@ -12,6 +12,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from rivc.task import parse_env_options
+
 OBS_SCALE: dict[str, tuple[float, ...]] = {
     # cart position, cart velocity, pole angle, pole angular velocity: the termination bounds
     # (2.4 m, 12° = 0.2095 rad) and about the largest velocities seen in balanced play.
@@ -19,24 +21,9 @@ OBS_SCALE: dict[str, tuple[float, ...]] = {
 }
 
 
-def parse_env_options(items) -> dict:
-    """``("trajectory=random", "clutter=8")`` → ``{"trajectory": "random", "clutter": 8}``.
-
-    Values are read as JSON where they parse (numbers, booleans, lists), else as strings.
-    """
-    import json
-
-    out = {}
-    for item in items or ():
-        key, sep, value = str(item).partition("=")
-        if not sep or not key.strip().isidentifier():
-            raise ValueError(f"environment option {item!r} is not KEY=VALUE "
-                             "(e.g. trajectory=random)")
-        try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
-    return out
+SPACES_TWIN: dict[str, str] = {"PanTiltRobot-v0": "PanTilt-v0"}
+"""Tasks that drive hardware when made, and the simulated task with the same spaces: the
+learner reads the spaces from the twin (it never opens a robot)."""
 
 
 def make_env(env_id: str, *, horizon: int, scale_obs: bool = True,

@@ -1,4 +1,4 @@
-"""``VisualServo-v0``: keep a ball in the middle of an 84×84 camera frame (paper §5.2, SPEC §6).
+"""``VisualServo-v0``: keep a ball in the middle of an 84×84 camera frame (paper §5.2).
 
 The world is a grayscale strip ``field_width × frame_size`` pixels. A ball of radius
 ``ball_radius`` moves horizontally along the strip's middle row,

@@ -1,4 +1,4 @@
-"""Method comparison (paper §5.1, SPEC §8): every method on one preset over several seeds.
+"""Method comparison (paper §5.1, docs/method.md §8): every method on one preset over several seeds.
 
     rivc compare --preset cartpole-quick --seeds 0 1 2 --out runs/compare
 
@@ -14,18 +14,18 @@ from pathlib import Path
 
 import numpy as np
 
-from rivc.algos.methods import METHODS
-from rivc.config import preset
 from rivc.io import atomic_write_json, atomic_write_text
-from rivc.run import CONFIG, read_metrics, resume, train
+from rivc.learn.config import preset
+from rivc.learn.methods import METHODS
+from rivc.learn.run import CONFIG, read_metrics, resume, train
 
 PAPER_RATIO_CARTPOLE = {"rivc": 1.0, "rivc-no-gio": 0.75, "rivc-no-quant": 0.75,
                         "r-stdp": 0.14, "fpnn-cvi": 1.0, "drl2snn": None}
-"""Total reward relative to RIVC on CartPole as the paper reports it (SPEC §8; the paper
+"""Total reward relative to RIVC on CartPole as the paper reports it (docs/method.md §8; the paper
 gives no number for DRL2SNN on CartPole beyond its low agreement rate)."""
 
 PAPER_RATIO_VISUAL_SERVO = {"rivc": 1.0, "rivc-no-gio": 0.83, "r-stdp": 0.0}
-"""Visual servo (SPEC §8): only RIVC learns, RIVC w/o GIO ≈ 83% of RIVC, R-STDP does not
+"""Visual servo (docs/method.md §8): only RIVC learns, RIVC w/o GIO ≈ 83% of RIVC, R-STDP does not
 progress (0). The paper does not say how it forms a ratio of negative rewards."""
 
 PAPER_RATIOS = {"CartPole-v1": PAPER_RATIO_CARTPOLE, "VisualServo-v0": PAPER_RATIO_VISUAL_SERVO}

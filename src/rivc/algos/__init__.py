@@ -1,1 +1,0 @@
-"""Value targets and update rules (SPEC §3, §7)."""

@@ -1,0 +1,76 @@
+"""``rivc eval``: episodes with a run's saved SNN policy and with the QNN it was converted from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from rivc.envs import make_env
+from rivc.envs.baselines import STILL_ACTION, reference_returns
+from rivc.learn.config import TrainConfig
+from rivc.learn.convert import agreement_rate
+from rivc.learn.learners import THETA_F, build_net
+from rivc.learn.methods import get_method
+from rivc.learn.nets import QNet
+from rivc.learn.run import CONFIG, POLICY, latest_checkpoint, load_config
+from rivc.runtime.collector import Runtime, env_spaces
+from rivc.runtime.formats import load_policy_file
+from rivc.runtime.rollout import run_episodes
+from rivc.runtime.sampler import SoftmaxPolicy
+from rivc.seeding import derive_seed, episode_seeds
+
+
+def load_run(run_dir: Path) -> tuple[TrainConfig, Runtime, QNet | None]:
+    """The config, the saved policy (any format) and the QNN (θf of the last checkpoint) of a
+    run; ``None`` for the QNN of an R-STDP run (it trains the SNN itself)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG).exists():
+        raise ValueError(f"{run_dir} is not a run directory (no {CONFIG})")
+    cfg = load_config(run_dir)
+    if not (run_dir / POLICY).exists():
+        raise ValueError(f"{run_dir} has no {POLICY} yet (no iteration completed)")
+    snn = load_policy_file(run_dir / POLICY)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise ValueError(f"{run_dir} has no checkpoint yet (no iteration completed)")
+    if get_method(cfg.method).learner == "rstdp":
+        return cfg, snn, None
+    env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options)
+    qnet = build_net(cfg, env_spaces(env))
+    env.close()
+    qnet.load_state_dict(load_file(str(ckpt / THETA_F)))
+    return cfg, snn, qnet
+
+
+def _summary(returns: list[float]) -> dict:
+    r = np.asarray(returns)
+    return {"mean": float(r.mean()), "std": float(r.std()), "returns": [float(x) for x in r]}
+
+
+def evaluate(run_dir: Path, *, episodes: int = 10, seed: int = 12345,
+             greedy: bool = False) -> dict:
+    """Run ``episodes`` episodes with the SNN and with the QNN policy (same episode seeds)."""
+    cfg, snn, qnet = load_run(run_dir)
+    env = make_env(cfg.env, horizon=cfg.horizon, options=cfg.env_options)
+    seeds, action_seeds = episode_seeds(derive_seed(seed), episodes)
+    out = {}
+    states = None
+    for name, p_fn in (("snn", snn), ("qnn", qnet)):
+        if p_fn is None:
+            continue
+        act = SoftmaxPolicy(p_fn, beta=cfg.beta, greedy=greedy, episode_seeds=action_seeds)
+        ro = run_episodes([env], act, seeds=seeds)
+        out[name] = _summary(ro.episode_returns)
+        if name == "snn":
+            states = ro.transitions.obs
+    env.close()
+    out["states"] = len(states)
+    out["agreement"] = (None if qnet is None
+                        else agreement_rate(qnet, snn, torch.as_tensor(states)))
+    if cfg.env in STILL_ACTION:  # image tasks: what random moves and standing still score
+        out["reference"] = reference_returns(cfg.env, horizon=cfg.horizon, episodes=episodes,
+                                             seed=seed, options=cfg.env_options)
+    return out

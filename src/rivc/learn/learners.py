@@ -1,0 +1,361 @@
+"""The learners behind one protocol: what the server holds and how it updates it.
+
+:class:`Learner` is everything the loop (:mod:`rivc.learn.loop`) and the run directory
+(:mod:`rivc.learn.run`) ask of a learner; :class:`GradientLearner` (θf trained by backprop on
+CVI / DQN targets, every method but R-STDP) and :class:`RSTDPLearner` (the SNN's own weights,
+reward-modulated STDP) implement all of it. One update of the gradient learner
+(docs/method.md §5, step 3)::
+
+    θ⁻ = θf;  y = targets for all of D                once: θ⁻ is fixed for the iteration
+    C epochs: shuffle D, minibatches of B, loss ½(y − P(s,a; Q_noisy(θf)))², Adam step on θf
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from rivc.learn.buffer import ReplayBuffer
+from rivc.learn.config import TrainConfig
+from rivc.learn.convert import agreement_rate, convert, fpnn_runtime
+from rivc.learn.cvi import cvi_targets, dqn_targets, td_loss
+from rivc.learn.methods import Method, get_method
+from rivc.learn.nets import QNet, cnn, mlp, parse_convs
+from rivc.learn.normalize import normalize
+from rivc.learn.rstdp import returns_to_go, rstdp_delta, rstdp_step
+from rivc.runtime.collector import PolicyArtifact, Runtime, TaskSpaces
+from rivc.runtime.rstdp_net import RSTDPNet
+from rivc.runtime.snn import SNN
+from rivc.seeding import (
+    STREAM_EPISODES,
+    STREAM_INIT,
+    STREAM_NORM_STATES,
+    STREAM_UPDATE,
+    derive_seed,
+)
+
+THETA_F, OPTIMIZER = "theta_f.safetensors", "optimizer.safetensors"
+
+
+@dataclass(frozen=True)
+class Update:
+    """What an update reports: the mean loss (``None`` without one) and the gradient steps."""
+
+    loss: float | None
+    steps: int
+
+
+class Learner(Protocol):
+    """The server side as the loop sees it."""
+
+    cfg: TrainConfig
+    buffer: ReplayBuffer
+
+    def policy(self, version: int) -> PolicyArtifact:
+        """Policy ``version`` for the edge (θs = convert(Q(θf)), R-STDP's SNN, or the FPNN)."""
+        ...
+
+    def snn(self) -> Runtime:
+        """The SNN policy of the latest :meth:`policy` (what ``snn_policy.safetensors`` holds)."""
+        ...
+
+    def agreement(self, states: np.ndarray) -> float | None:
+        """Argmax agreement of the trained net and :meth:`snn` on ``states``; ``None`` where
+        the trained net is the SNN itself."""
+        ...
+
+    def update(self, iteration: int) -> Update: ...
+
+    def save_state(self, folder: Path) -> None:
+        """Write the trained weights (and optimizer state) into ``folder``."""
+        ...
+
+    def load_state(self, folder: Path) -> None: ...
+
+
+# ------------------------------------------------------------------------------ targets
+
+
+@torch.no_grad()
+def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
+                    chunk: int | None = None) -> torch.Tensor:
+    """Targets ``y`` for all of D with θ⁻ = the current θf (no noise), docs/method.md §3.
+
+    CVI with the resolved config's α (0 for ``rivc-no-gio``) or the DQN max target
+    (``drl2snn``), as the method says. D goes through the network in chunks (default: about
+    2^24 input values, e.g. 792 camera frames).
+    """
+    method = get_method(cfg.method)
+    alpha = cfg.alpha if method.gio else 0.0
+    if chunk is None:
+        chunk = max(256, 2**24 // max(1, data["obs"][0].numel()))
+    ys = []
+    for s in range(0, len(data["actions"]), chunk):
+        sl = slice(s, s + chunk)
+        p_next = qnet(data["next_obs"][sl])
+        rewards = data["rewards"][sl] * cfg.reward_scale
+        if method.target == "dqn":
+            ys.append(dqn_targets(p_next=p_next, rewards=rewards,
+                                  terminated=data["terminated"][sl], gamma=cfg.gamma))
+            continue
+        ys.append(cvi_targets(
+            p_next=p_next, p_now=qnet(data["obs"][sl]),
+            actions=data["actions"][sl], rewards=rewards,
+            terminated=data["terminated"][sl], alpha=alpha, beta=cfg.beta, gamma=cfg.gamma,
+        ))
+    return torch.cat(ys)
+
+
+def n_minibatches(n: int, batch_size: int) -> int:
+    """``round(|D| / B)`` minibatches an epoch, at least one (Algorithm 1)."""
+    return max(1, round(n / batch_size))
+
+
+def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
+                actions: torch.Tensor, y: torch.Tensor, *, epochs: int, batch_size: int,
+                seed: int) -> tuple[float, int]:
+    """C epochs of minibatch regression of ``P(s, a; Q_noisy(θf))`` on fixed ``y``.
+
+    ``seed`` drives the shuffles and the weight noise. Returns the mean loss over every step
+    and the number of gradient steps.
+    """
+    n = len(y)
+    device = obs.device
+    rng = np.random.default_rng(seed)
+    if device.type == "cpu":
+        noise_gen = rng  # numpy's generator is ~3x faster than torch's on the CPU
+    else:
+        noise_gen = torch.Generator(device=device).manual_seed(seed)
+    total, steps = torch.zeros((), device=device), 0
+    for _ in range(epochs):
+        perm = torch.as_tensor(rng.permutation(n), device=device)
+        for k in range(n_minibatches(n, batch_size)):
+            idx = perm[k * batch_size : (k + 1) * batch_size]
+            p = qnet(obs[idx], noise=True, generator=noise_gen)
+            loss = td_loss(y[idx], p.gather(1, actions[idx, None]).squeeze(1))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.detach()
+            steps += 1
+    return float(total) / max(steps, 1), steps
+
+
+# ------------------------------------------------------------------------------ networks
+
+
+def input_scale(obs_dtype: str) -> float:
+    """1/255 for uint8 camera frames (the first layer reads intensities in [0, 1]), else 1."""
+    return 1.0 / 255.0 if np.dtype(obs_dtype) == np.uint8 else 1.0
+
+
+def build_net(cfg: TrainConfig, spaces: TaskSpaces) -> QNet:
+    """The network the (resolved) config trains: a k-bit QNN, or fp32 (k = 32).
+
+    Flat observations get the MLP (``cfg.hidden``), images ``[C, H, W]`` the CNN
+    (``cfg.convs``, then ``cfg.hidden``).
+    """
+    method = get_method(cfg.method)
+    kw = dict(bits=cfg.bits, sigma=cfg.sigma, activation=method.activation,
+              input_scale=input_scale(spaces.obs_dtype), input_bias=method.input_bias)
+    obs_shape = tuple(spaces.obs_shape)
+    if len(obs_shape) == 1:
+        return mlp(obs_shape[0], cfg.hidden, spaces.n_actions, **kw)
+    if len(obs_shape) == 3:
+        return cnn(obs_shape, spaces.n_actions, convs=parse_convs(cfg.convs),
+                   hidden=cfg.hidden, **kw)
+    raise ValueError(f"observations must be flat [D] or images [C, H, W], got shape {obs_shape}")
+
+
+def _cpu_copy(qnet: QNet) -> QNet:
+    if next(qnet.parameters()).device.type == "cpu":
+        return qnet
+    return copy.deepcopy(qnet).cpu()
+
+
+def _check_resolved(cfg: TrainConfig) -> None:
+    if cfg.timesteps is None or cfg.buffer_size is None:
+        raise ValueError("a learner needs a resolved config (rivc.learn.config.resolve)")
+
+
+# ------------------------------------------------------------------------------ learners
+
+
+class GradientLearner:
+    """θf, its optimizer, the replay D, conversion and the gradient update."""
+
+    def __init__(self, cfg: TrainConfig, *, spaces: TaskSpaces) -> None:
+        _check_resolved(cfg)
+        self.cfg = cfg
+        self.method: Method = get_method(cfg.method)
+        self.spaces = spaces
+        torch.manual_seed(derive_seed(cfg.seed, STREAM_INIT))
+        self.qnet = build_net(cfg, spaces)
+        self.qnet.to(cfg.device)
+        self.opt = torch.optim.Adam(self.qnet.parameters(), lr=cfg.lr, fused=True)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=spaces.obs_shape,
+                                   obs_dtype=spaces.obs_dtype)
+        self._snn: SNN | None = None
+
+    def convert(self) -> SNN:
+        """θs = convert(Q(θf)), or the normalized fp32 net on D's states (DRL2SNN, FPNN-CVI)."""
+        cfg, net = self.cfg, _cpu_copy(self.qnet)
+        if self.method.conversion == "qnn":
+            return convert(net, profile=cfg.profile, neuron=cfg.neuron,
+                           timesteps=cfg.timesteps)
+        return normalize(net, self.normalization_states(), neuron=cfg.neuron,
+                         timesteps=cfg.timesteps, percentile=cfg.norm_percentile)
+
+    def normalization_states(self) -> torch.Tensor:
+        """The states in D; before any data, standard-normal states of the observation shape
+        (only the first, untrained policy is normalized on those)."""
+        if len(self.buffer):
+            return self.buffer.tensors()["obs"]
+        gen = torch.Generator().manual_seed(derive_seed(self.cfg.seed, 0, STREAM_NORM_STATES))
+        shape = tuple(self.spaces.obs_shape)
+        if np.dtype(self.spaces.obs_dtype) == np.uint8:
+            return torch.randint(0, 256, (256, *shape), generator=gen).float()
+        return torch.randn(256, *shape, generator=gen)
+
+    def policy(self, version: int) -> PolicyArtifact:
+        self._snn = self.convert()
+        runtime = (self._snn if self.method.sampler == "snn"
+                   else fpnn_runtime(_cpu_copy(self.qnet)))
+        return PolicyArtifact(version=version, runtime=runtime, beta=self.cfg.beta,
+                              seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+
+    def snn(self) -> SNN:
+        if self._snn is None:
+            self._snn = self.convert()
+        return self._snn
+
+    def agreement(self, states: np.ndarray) -> float:
+        return agreement_rate(_cpu_copy(self.qnet), self.snn(), torch.as_tensor(states))
+
+    def update(self, iteration: int) -> Update:
+        """θ⁻ = θf, targets once, then C epochs (docs/method.md §5 step 3)."""
+        data = self.buffer.tensors(self.cfg.device)
+        y = compute_targets(self.qnet, data, self.cfg)
+        loss, steps = fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
+                                  epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
+                                  seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE))
+        self._snn = None
+        return Update(loss=loss, steps=steps)
+
+    def save_state(self, folder: Path) -> None:
+        state = {k: v.detach().cpu().contiguous() for k, v in self.qnet.state_dict().items()}
+        save_file(state, str(folder / THETA_F), metadata={"method": self.cfg.method})
+        _optimizer_to_safetensors(self.opt, folder / OPTIMIZER)
+
+    def load_state(self, folder: Path) -> None:
+        self.qnet.load_state_dict(load_file(str(folder / THETA_F)))
+        _optimizer_from_safetensors(self.opt, folder / OPTIMIZER)
+        self._snn = None
+
+
+class RSTDPLearner:
+    """The learner of method ``r-stdp``: the SNN's weights, trained by R-STDP (no backprop).
+
+    The replay D is kept for bookkeeping, but each update uses only the transitions of the
+    policy version just collected (the rule is on-policy).
+    """
+
+    def __init__(self, cfg: TrainConfig, *, spaces: TaskSpaces) -> None:
+        _check_resolved(cfg)
+        self.cfg = cfg
+        self.method = get_method(cfg.method)
+        rc = cfg.rstdp
+        obs_shape = tuple(spaces.obs_shape)
+        flat = len(obs_shape) == 1
+        n_in = obs_shape[0] * rc.centers if flat else int(np.prod(obs_shape))
+        gen = torch.Generator().manual_seed(derive_seed(cfg.seed, STREAM_INIT))
+        w = torch.rand(spaces.n_actions, n_in, generator=gen) * rc.w_init
+        w = w * (rc.w_init / 2 * n_in / w.sum(1, keepdim=True))  # every action starts equal
+        self.net = RSTDPNet(weight=w, encoding="grf" if flat else "rate", centers=rc.centers,
+                            radius=rc.radius, timesteps=cfg.timesteps, threshold=rc.threshold,
+                            neuron=cfg.neuron)
+        self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=obs_shape,
+                                   obs_dtype=spaces.obs_dtype)
+        self.row_sums = self.net.weight.sum(1) if rc.scaling else None
+
+    def policy(self, version: int) -> PolicyArtifact:
+        return PolicyArtifact(version=version, runtime=self.net, beta=self.cfg.beta,
+                              seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
+
+    def snn(self) -> RSTDPNet:
+        return self.net
+
+    def agreement(self, states: np.ndarray) -> None:
+        """None: nothing is converted, the trained network is the SNN."""
+        return None
+
+    def update(self, iteration: int) -> Update:
+        """One R-STDP weight update from the iteration's episodes (:mod:`rivc.learn.rstdp`)."""
+        data = self.buffer.tensors()
+        mine = data["policy_version"] == iteration
+        obs, actions = data["obs"][mine], data["actions"][mine]
+        done = (data["terminated"][mine] | data["truncated"][mine]).numpy()
+        g = returns_to_go(data["rewards"][mine].numpy(), done, self.cfg.gamma)
+        modulator = torch.as_tensor((g - g.mean()) / (g.std() + 1e-8), dtype=torch.float32)
+        rc = self.cfg.rstdp
+        delta = rstdp_delta(self.net, obs, actions, modulator, rc)
+        weight = rstdp_step(self.net.weight, delta, len(actions), lr=rc.lr, w_min=rc.w_min,
+                            w_max=rc.w_max, row_sums=self.row_sums)
+        self.net = dataclasses.replace(self.net, weight=weight)
+        return Update(loss=None, steps=1)
+
+    def save_state(self, folder: Path) -> None:
+        save_file({"weight": self.net.weight.contiguous()}, str(folder / THETA_F),
+                  metadata={"method": self.cfg.method})
+
+    def load_state(self, folder: Path) -> None:
+        self.net = dataclasses.replace(self.net, weight=load_file(str(folder / THETA_F))["weight"])
+
+
+def make_learner(cfg: TrainConfig, *, spaces: TaskSpaces) -> Learner:
+    """The learner the (resolved) config's method needs."""
+    cls = RSTDPLearner if get_method(cfg.method).learner == "rstdp" else GradientLearner
+    return cls(cfg, spaces=spaces)
+
+
+# ------------------------------------------------------------------------- optimizer files
+
+
+def _optimizer_to_safetensors(opt: torch.optim.Optimizer, path: Path) -> None:
+    import json
+
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"state.{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{pid}.{k}"] = v
+    meta = {"param_groups": json.dumps(sd["param_groups"]), "scalars": json.dumps(scalars)}
+    save_file(tensors, str(path), metadata=meta)
+
+
+def _optimizer_from_safetensors(opt: torch.optim.Optimizer, path: Path) -> None:
+    import json
+
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = v
+    for key, v in json.loads(meta["scalars"]).items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})

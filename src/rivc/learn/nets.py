@@ -1,0 +1,192 @@
+"""Bias-free quantized networks (docs/method.md §2, §6): the QNN whose θf the learner trains.
+
+Layer ``l`` computes ``x_l = ReLU^q( Q(W_l) · x_{l−1} )`` for the hidden layers and
+``P = Q(W_L) · x_{L−1}`` (linear, no activation) at the output (paper Eq. 10). The first layer
+reads the observation unquantized.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from rivc.learn.quant import QConv2d, QLinear, check_bits, relu_q
+from rivc.runtime.inputs import prepare_input
+
+ACTIVATIONS = ("relu_q", "relu")
+"""``relu_q``: ReLU^q of docs/method.md §2 (σ·clip for k = 32); ``relu``: plain max(0, x)
+(fp32 baselines)."""
+
+
+class QNet(nn.Module):
+    """A chain of bias-free :class:`QLinear` / :class:`QConv2d` layers.
+
+    ``parameters()`` are exactly the fp32 weights θf, layer by layer. Convolutions come first;
+    their output is flattened before the first fully connected layer.
+
+    The first layer reads ``prepare_input(x, scale=input_scale, constant=input_bias)``:
+    observations times ``input_scale`` (1/255 for uint8 frames) and, with ``input_bias``, one
+    more input fixed at 1 (a first-layer bias as an input neuron; see
+    :func:`rivc.runtime.inputs.append_constant_input`).
+    """
+
+    def __init__(
+        self,
+        layers: list[QLinear | QConv2d],
+        *,
+        bits: int,
+        sigma: float = 1.0,
+        activation: str = "relu_q",
+        input_scale: float = 1.0,
+        input_bias: bool = False,
+    ) -> None:
+        super().__init__()
+        if not layers:
+            raise ValueError("a QNet needs at least one layer")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}")
+        relu_q(torch.zeros(1), check_bits(bits), sigma)  # validates sigma
+        self.layers = nn.ModuleList(layers)
+        self.bits = bits
+        self.sigma = float(sigma)
+        self.activation = activation
+        if not (isinstance(input_scale, (int, float)) and input_scale > 0):
+            raise ValueError(f"input_scale must be > 0, got {input_scale!r}")
+        self.input_scale = float(input_scale)
+        self.input_bias = bool(input_bias)
+
+    def act(self, z: Tensor) -> Tensor:
+        """The hidden-layer activation applied to a pre-activation ``z``."""
+        if self.activation == "relu":
+            return torch.relu(z)
+        return relu_q(z, self.bits, self.sigma)
+
+    def forward(
+        self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """``P(s, ·; θq)``; ``noise=True`` uses the update-step weights of Eq. 13."""
+        return self.pre_activations(x, noise=noise, generator=generator)[-1]
+
+    def pre_activations(
+        self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> list[Tensor]:
+        """Every layer's pre-activation ``Q(W_l)·x_{l−1}``; the last one is P."""
+        zs = []
+        x = prepare_input(x, scale=self.input_scale, constant=self.input_bias)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if isinstance(layer, QLinear) and x.dim() > 2:
+                x = x.flatten(1)
+            z = layer(x, noise=noise, generator=generator)
+            zs.append(z)
+            if i < last:
+                x = self.act(z)
+        return zs
+
+
+def mlp(
+    in_dim: int,
+    hidden: tuple[int, ...],
+    n_actions: int,
+    *,
+    bits: int,
+    sigma: float = 1.0,
+    activation: str = "relu_q",
+    input_scale: float = 1.0,
+    input_bias: bool = False,
+) -> QNet:
+    """The bias-free quantized MLP ``in_dim → hidden... → n_actions``.
+
+    CartPole in the paper: 4 → 256 → 256 → 2. See :func:`equal_output_rows` for the output
+    layer's initialization. ``input_bias`` adds a constant input (first layer ``in_dim + 1``).
+    """
+    dims = [in_dim + int(bool(input_bias)), *hidden, n_actions]
+    layers = [
+        QLinear(in_features=i, out_features=o, bits=bits) for i, o in zip(dims[:-1], dims[1:])
+    ]
+    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
+                                  input_scale=input_scale, input_bias=input_bias))
+
+
+PAPER_CONVS: tuple[tuple[int, int, int], ...] = ((16, 7, 2), (32, 5, 2), (64, 5, 1), (64, 3, 1))
+"""The paper's convolution stack (docs/method.md §6) as ``(out_channels, kernel, stride)``;
+then FC 256, 256."""
+
+
+def parse_convs(specs: tuple[str, ...] | list[str]) -> tuple[tuple[int, int, int], ...]:
+    """``("16x7s2", ...)`` → ``((16, 7, 2), ...)``: out channels, kernel, stride."""
+    import re
+
+    out = []
+    for spec in specs:
+        m = re.fullmatch(r"(\d+)x(\d+)s(\d+)", str(spec).strip())
+        if not m or min(int(g) for g in m.groups()) < 1:
+            raise ValueError(f"convolution {spec!r} is not OUTxKERNELsSTRIDE with positive "
+                             "integers, e.g. 16x7s2")
+        out.append(tuple(int(g) for g in m.groups()))
+    if not out:
+        raise ValueError("convs needs at least one convolution, e.g. 16x7s2")
+    return tuple(out)
+
+
+def conv_output_hw(hw: tuple[int, int], convs: tuple[tuple[int, int, int], ...]) -> tuple[int, int]:
+    """Spatial size after the (unpadded) convolutions ``convs``; errors if it shrinks below 1."""
+    h, w = hw
+    for i, (_, k, s) in enumerate(convs):
+        h, w = (h - k) // s + 1, (w - k) // s + 1
+        if h < 1 or w < 1:
+            raise ValueError(f"convolution {i} (kernel {k}, stride {s}) leaves no pixels of a "
+                             f"{hw[0]}x{hw[1]} input")
+    return h, w
+
+
+def cnn(
+    obs_shape: tuple[int, int, int],
+    n_actions: int,
+    *,
+    convs: tuple[tuple[int, int, int], ...] = PAPER_CONVS,
+    hidden: tuple[int, ...] = (256, 256),
+    bits: int,
+    sigma: float = 1.0,
+    activation: str = "relu_q",
+    input_scale: float = 1.0,
+    input_bias: bool = False,
+) -> QNet:
+    """The bias-free quantized CNN for image observations ``[C, H, W]``.
+
+    ``convs`` are ``(out_channels, kernel, stride)``, unpadded, ReLU^q after each; then the fully
+    connected ``hidden`` layers and the linear output. The paper's visual-servo network
+    (docs/method.md §6) is the default: Conv(3,16,7,2) → Conv(16,32,5,2) → Conv(32,64,5,1) →
+    Conv(64,64,3,1) → FC 256 → FC 256 → FC A; on 84×84 that is 39², 18², 14², 12² pixels.
+    """
+    if len(obs_shape) != 3:
+        raise ValueError(f"the CNN needs [C, H, W] observations, got shape {tuple(obs_shape)}")
+    if not convs:
+        raise ValueError("the CNN needs at least one convolution")
+    c = obs_shape[0] + int(bool(input_bias))
+    layers: list[QLinear | QConv2d] = []
+    for out, k, s in convs:
+        layers.append(QConv2d(in_channels=c, out_channels=out, kernel_size=k, stride=s,
+                              bits=bits))
+        c = out
+    h, w = conv_output_hw(tuple(obs_shape[1:]), convs)
+    dims = [c * h * w, *hidden, n_actions]
+    layers += [QLinear(in_features=i, out_features=o, bits=bits)
+               for i, o in zip(dims[:-1], dims[1:])]
+    return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
+                                  input_scale=input_scale, input_bias=input_bias))
+
+
+@torch.no_grad()
+def equal_output_rows(net: QNet) -> QNet:
+    """Start every action's output row from the same weights, so the first policy is uniform.
+
+    The quantizer is scale-invariant (``Q`` divides by ``max|tanh W|``), so the output layer
+    cannot be initialized "small": a random one gives P gaps of several units between actions
+    and ``softmax(β·P)`` with β = 1 then takes one action almost always — some seeds never try
+    the other and never learn. With equal rows ``P(s, a)`` is the same for every ``a`` at the
+    start; the gradient of the taken action's row breaks the symmetry at once.
+    """
+    w = net.layers[-1].weight
+    w.copy_(w[:1].expand_as(w))
+    return net

@@ -1,0 +1,252 @@
+"""Quantization (docs/method.md §2; paper Eq. 11–14, 18).
+
+Symbols, as in the paper and docs/method.md:
+
+- ``n = 2^k − 1`` — the number of steps of a k-bit grid on [0, 1].
+- ``F_k(x) = round(n·x) / n`` for x in [0, 1]                         (Eq. 11)
+- ``Q(w) = 2·F_k( tanh(w) / (2·max|tanh(W_l)|) + 1/2 ) − 1``          (Eq. 12, DoReFa;
+  the paper prints ``− 1/2``, a typo: docs/method.md §2)
+- noise, update step only: ``+ Uniform(−0.5, 0.5) / n`` inside F_k    (Eq. 13–14)
+- ``ReLU^q(x) = σ/n · round(n·clip(x, 0, 1))``                        (Eq. 18)
+
+``round`` is :func:`torch.round` (round half to even) and its gradient is the identity
+(straight-through estimator); ``clip`` passes no gradient outside [0, 1]. ``k >= 32`` means
+float: weights are used unchanged and the activation is ``σ·clip(x, 0, 1)``.
+
+A quantized weight is ``Q = (2·j − n) / n`` with an integer level ``j`` in 0..n, so ``n·Q`` is
+an odd integer in [−n, n]: that integer is what :mod:`rivc.learn.convert` puts on the chip.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+FLOAT_BITS = 32
+"""Bit width that means "not quantized" (docs/method.md §2: k = 32 means float)."""
+
+
+def check_bits(bits: int, name: str = "bits") -> int:
+    """Return ``bits`` if it is an int in 1..32, else raise a ``ValueError`` naming it."""
+    if isinstance(bits, bool) or not isinstance(bits, int) or not 1 <= bits <= FLOAT_BITS:
+        raise ValueError(f"{name} must be an integer in 1..{FLOAT_BITS} (32 = float), got {bits!r}")
+    return bits
+
+
+def grid_steps(bits: int) -> int:
+    """``n = 2^k − 1``, the number of steps of a k-bit grid (1 for float, k >= 32)."""
+    check_bits(bits)
+    return 1 if bits >= FLOAT_BITS else 2**bits - 1
+
+
+def round_ste(x: Tensor) -> Tensor:
+    """``round(x)`` in the forward pass, identity gradient in the backward pass."""
+    return x + (torch.round(x) - x).detach()
+
+
+def f_k(x: Tensor, bits: int) -> Tensor:
+    """``F_k(x) = round((2^k − 1)·x) / (2^k − 1)`` with a straight-through gradient (Eq. 11)."""
+    n = grid_steps(bits)
+    return round_ste(n * x) / n
+
+
+def _levels(t: Tensor, n: int, noise: bool, generator) -> tuple[Tensor, float]:
+    """``(j, m)``: the integer level ``j = round(n·u)`` in 0..n of each ``t = tanh(w)``, with
+    ``n·u = n·t/(2m) + n/2`` (+ ``r − ½``, ``r ~ Uniform[0, 1)``, with noise) and
+    ``m = max|t|``. The one computation of the level: the QNN's forward pass and the SNN's
+    integer weights both take it from here, so θq and θs agree bit for bit.
+
+    The level is clipped to 0..n, which only catches float rounding at the top end (``n·u``
+    stays in [−½, n + ½) even with noise).
+    """
+    lo, hi = torch.aminmax(t)
+    m = max(float(hi), -float(lo), torch.finfo(t.dtype).tiny)
+    if noise:
+        nu = uniform_like(t, generator)
+        nu.add_(t, alpha=n / (2 * m)).add_((n - 1) / 2)
+    else:
+        nu = t * (n / (2 * m)) + n / 2
+    return nu.round_().clamp_(0, n), m
+
+
+def weight_levels(
+    w: Tensor, bits: int, *, noise: bool = False, generator: torch.Generator | None = None
+) -> Tensor:
+    """The integer level ``j`` in 0..n of each weight (no gradient): ``Q(w) = (2j − n)/n``,
+    computed exactly as the QNN's forward pass computes it (:func:`_levels`)."""
+    n = grid_steps(bits)
+    with torch.no_grad():
+        return _levels(torch.tanh(w), n, noise, generator)[0]
+
+
+class _QuantizeWeight(torch.autograd.Function):
+    """``Q(w) = (2·j − n)/n``, ``j = round(n·u)``, ``u = tanh(w)/(2m) + ½ (+ noise)``,
+    ``m = max|tanh(w)|``.
+
+    Backward (STE for round): ``dQ/du = 2``, ``du/dt = 1/(2m)`` plus the max term
+    ``−Σ(g·t)/(2m²)·sign(t_*)`` on the element ``t_*`` that is the max, ``dt/dw = 1 − t²``.
+    Equal to autograd through the plain formula (tests check it), in a few in-place tensor
+    ops instead of a few dozen. ``n·u`` stays in [−½, n + ½) even with noise, so the level
+    clip only catches float rounding at the top end.
+    """
+
+    @staticmethod
+    def forward(ctx, w, bits, noise, generator):
+        n = grid_steps(bits)
+        t = torch.tanh(w)
+        j, m = _levels(t, n, noise, generator)
+        ctx.save_for_backward(t)
+        ctx.m = m
+        return j.mul_(2).sub_(n).div_(n)
+
+    @staticmethod
+    def backward(ctx, g):
+        (t,) = ctx.saved_tensors
+        m = ctx.m
+        gt = g / m  # dQ/du · du/dt = 2 · 1/(2m)
+        gm = -float((g * t).sum()) / (m * m)
+        at_max = t.abs() == m  # d max|t| / dt = sign(t) at the max (shared if tied)
+        gt.add_(torch.sign(t) * at_max, alpha=gm / max(int(at_max.sum()), 1))
+        return gt.mul_(1 - t * t), None, None, None
+
+
+def uniform_like(t: Tensor, generator) -> Tensor:
+    """``Uniform[0, 1)`` noise shaped like ``t``. ``generator`` is a ``torch.Generator`` or a
+    ``numpy.random.Generator`` (about 3× faster on the CPU than torch's), or ``None``."""
+    if isinstance(generator, np.random.Generator):
+        r = generator.random(t.numel(), dtype=np.float32 if t.dtype == torch.float32 else None)
+        return torch.from_numpy(r).to(t.device, t.dtype).view(t.shape)
+    return torch.rand(t.shape, generator=generator, dtype=t.dtype, device=t.device)
+
+
+def quantize_weight(
+    w: Tensor, bits: int, *, noise: bool = False, generator: torch.Generator | None = None
+) -> Tensor:
+    """DoReFa weight quantizer ``Q(w)`` in [−1, 1], per tensor (Eq. 12; Eq. 13–14 with noise).
+
+    ``Q(w) = 2·F_k(tanh(w) / (2·max|tanh(W)|) + 1/2 + N(k)) − 1`` with
+    ``N(k) = Uniform(−0.5, 0.5)/(2^k − 1)`` only when ``noise=True`` (the update step).
+    ``bits >= 32`` returns ``w`` unchanged. Gradients: STE through round; tanh, max and the
+    affine maps normally. Computed as ``(2j − n)/n``, which equals ``2·F_k(u) − 1`` and is
+    bit-identical to the SNN's ``(integer weight)/n``.
+    """
+    if check_bits(bits) >= FLOAT_BITS:
+        return w
+    return _QuantizeWeight.apply(w, bits, noise, generator)
+
+
+class _ReLUQ(torch.autograd.Function):
+    """``σ/n·round(n·clip(x, 0, 1))``; backward ``σ·g`` inside [0, 1], 0 outside (STE)."""
+
+    @staticmethod
+    def forward(ctx, x, n, sigma):
+        inside = (x >= 0) & (x <= 1)
+        ctx.save_for_backward(inside)
+        ctx.sigma = sigma
+        return torch.round(x.clamp(0.0, 1.0) * n) * (sigma / n)
+
+    @staticmethod
+    def backward(ctx, g):
+        (inside,) = ctx.saved_tensors
+        return torch.where(inside, g * ctx.sigma, 0.0), None, None
+
+
+def relu_q(x: Tensor, bits: int, sigma: float = 1.0) -> Tensor:
+    """Clipped quantized ReLU ``ReLU^q(x) = σ/(2^k − 1)·round((2^k − 1)·clip(x, 0, 1))`` (Eq. 18).
+
+    ``bits >= 32`` gives ``σ·clip(x, 0, 1)``. Straight-through gradient for round; zero
+    gradient outside [0, 1].
+    """
+    check_bits(bits)
+    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a finite number > 0, got {sigma!r}")
+    if bits >= FLOAT_BITS:
+        return sigma * x.clamp(0.0, 1.0)
+    return _ReLUQ.apply(x, grid_steps(bits), float(sigma))
+
+
+def activation_levels(x: Tensor, bits: int) -> Tensor:
+    """Integer activation level ``round(n·clip(x, 0, 1))`` of a pre-activation ``x`` (no grad)."""
+    n = grid_steps(bits)
+    return torch.round(n * x.detach().clamp(0.0, 1.0))
+
+
+class QLinear(nn.Module):
+    """Bias-free fully connected layer whose forward pass uses ``Q(W)`` (docs/method.md §2).
+
+    The only parameter is the fp32 master weight ``weight`` (θf), shape ``[out, in]``.
+    """
+
+    def __init__(self, *, in_features: int, out_features: int, bits: int) -> None:
+        super().__init__()
+        for name, v in (("in_features", in_features), ("out_features", out_features)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        self.bits = check_bits(bits)
+        self.weight = nn.Parameter(torch.empty(out_features, in_features))
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+
+    def quantized_weight(
+        self, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """θq of this layer, ``Q(W)`` (with update noise when ``noise``)."""
+        return quantize_weight(self.weight, self.bits, noise=noise, generator=generator)
+
+    def forward(
+        self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        return F.linear(x, self.quantized_weight(noise=noise, generator=generator))
+
+    def extra_repr(self) -> str:
+        o, i = self.weight.shape
+        return f"in_features={i}, out_features={o}, bits={self.bits}, bias=False"
+
+
+class QConv2d(nn.Module):
+    """Bias-free 2-D convolution whose forward pass uses ``Q(W)``; weight ``[out, in, kh, kw]``."""
+
+    def __init__(
+        self,
+        *,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int = 1,
+        padding: int = 0,
+        bits: int,
+    ) -> None:
+        super().__init__()
+        for name, v in (
+            ("in_channels", in_channels),
+            ("out_channels", out_channels),
+            ("kernel_size", kernel_size),
+            ("stride", stride),
+        ):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(padding, int) or padding < 0:
+            raise ValueError(f"padding must be a non-negative integer, got {padding!r}")
+        self.bits = check_bits(bits)
+        self.stride = stride
+        self.padding = padding
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+
+    def quantized_weight(
+        self, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        return quantize_weight(self.weight, self.bits, noise=noise, generator=generator)
+
+    def forward(
+        self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        w = self.quantized_weight(noise=noise, generator=generator)
+        return F.conv2d(x, w, stride=self.stride, padding=self.padding)
+
+    def extra_repr(self) -> str:
+        o, i, k, _ = self.weight.shape
+        return f"{i}, {o}, kernel_size={k}, stride={self.stride}, bits={self.bits}, bias=False"

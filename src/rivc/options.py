@@ -1,0 +1,102 @@
+"""Command-line options generated from configuration dataclasses (one declaration each).
+
+``add_options(parser, Cls)`` adds ``--field-name`` for every field of the frozen dataclass
+``Cls`` (a nested dataclass field ``rstdp`` gives ``--rstdp-field``), with the field's help
+text, range and the default of the preset shown; :func:`given` returns only what the user
+typed, so a preset stays a set of overrides and ``--resume`` can refuse changes.
+
+Why argparse and not tyro or jsonargparse (both were tried on this config): ``rivc edge`` must
+start without importing the learner (its options come from :class:`rivc.task.TaskConfig`
+alone), ``--resume`` must know which options were typed rather than equal to a default, and
+the option names users already type (``--bits``, ``--env-options``, ``--rstdp-lr``) must keep
+working; a 60-line generator over ``dataclasses.fields`` does all three without another
+dependency. This module imports neither wing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+
+from rivc.task import range_text
+
+_NESTED_SEP = "__"
+
+
+def _unwrap(t) -> tuple[type, bool]:
+    """(element type, is a tuple) of a field type, unwrapping ``X | None``."""
+    if isinstance(t, types.UnionType) or typing.get_origin(t) is typing.Union:
+        t = next(a for a in typing.get_args(t) if a is not type(None))
+    if typing.get_origin(t) is tuple:
+        return typing.get_args(t)[0], True
+    return t, False
+
+
+def _bool(text: str) -> bool:
+    low = text.lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def _number(typ: type):
+    def parse(text: str):
+        try:
+            return typ(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if typ is int else 'a number'}, got {text!r}") from None
+    parse.__name__ = typ.__name__
+    return parse
+
+
+def add_options(parser: argparse.ArgumentParser, cls: type, *, title: str,
+                shown=None, skip: frozenset[str] = frozenset(), prefix: str = "") -> None:
+    """Add an option per field of dataclass ``cls`` to a group ``title`` of ``parser``.
+
+    ``shown`` is an instance whose values ``--help`` shows as defaults (a preset's).
+    """
+    group = parser.add_argument_group(title)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = getattr(shown, f.name) if shown is not None else f.default
+        if dataclasses.is_dataclass(hints[f.name]):
+            add_options(parser, hints[f.name], title=f.metadata.get("help", f.name),
+                        shown=default, prefix=f"{prefix}{f.name}{_NESTED_SEP}")
+            continue
+        typ, many = _unwrap(hints[f.name])
+        conv = _bool if typ is bool else _number(typ) if typ in (int, float) else typ
+        text = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        rng = range_text(f.metadata)
+        flag = f"--{(prefix + f.name).replace(_NESTED_SEP, '-').replace('_', '-')}"
+        group.add_argument(flag, dest=prefix + f.name, type=conv, nargs="+" if many else None,
+                           default=None, metavar=f.name.upper(),
+                           help=f"{f.metadata.get('help', '')}{f', in {rng}' if rng else ''} "
+                                f"[default: {text}]")
+
+
+def given(args: argparse.Namespace, cls: type, *, skip: frozenset[str] = frozenset()) -> dict:
+    """The fields of ``cls`` set on the command line (nested dataclasses as instances built
+    from their defaults)."""
+    out: dict = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        if dataclasses.is_dataclass(hints[f.name]):
+            sub = {g.name: getattr(args, f"{f.name}{_NESTED_SEP}{g.name}")
+                   for g in dataclasses.fields(hints[f.name])
+                   if getattr(args, f"{f.name}{_NESTED_SEP}{g.name}", None) is not None}
+            if sub:
+                out[f.name] = dataclasses.replace(hints[f.name](), **sub)
+            continue
+        v = getattr(args, f.name, None)
+        if v is not None:
+            out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out

@@ -1,0 +1,251 @@
+"""An edge: an environment (a robot or a simulator) and a policy runtime, over ZeroMQ.
+
+The edge drives the conversation with a DEALER socket: ``hello`` → ``welcome`` (a fresh
+session), then ``ready`` → ``assign`` (or ``wait``), ``get_policy`` when the assigned version
+is new (the artifact's SHA-256 must match the hash in the assignment), the episodes,
+``samples`` → ``ack``. Every request waits at most ``timeout_s``; on a time-out the socket is
+closed, a new one connects, the edge says hello again (a new session) and resends the batch
+it had not seen acknowledged (same sequence number).
+
+It never imports training code: the policy is data (any format of
+:mod:`rivc.runtime.formats`) run by its runtime. It defends itself against a hostile or
+broken learner: every reply is a typed message with bounded fields (:mod:`rivc.protocol`),
+every policy is checked against :class:`RuntimeLimits` and the task before it runs, and an edge
+that has heard nothing useful for ``give_up_s`` stops.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zmq
+import zmq.auth
+
+from rivc import protocol as P
+from rivc.envs import make_env
+from rivc.runtime.collector import Runtime, env_spaces
+from rivc.runtime.formats import FORMATS, ArtifactError, load_artifact
+from rivc.runtime.rollout import run_episodes
+from rivc.runtime.sampler import SoftmaxPolicy
+from rivc.transitions import TRANSITION_FIELDS
+
+
+@dataclass(frozen=True)
+class RuntimeLimits:
+    """What an edge agrees to run; a policy beyond them is refused before it runs. Raise them
+    (``rivc edge --max-timesteps``, ...) for larger networks."""
+
+    max_timesteps: int = 4095
+    """SNN timesteps per action."""
+    max_weights: int = 20_000_000
+    """Weights in all layers together (the paper's CNN has 2.5 M)."""
+    max_episodes: int = 1024
+    """Episodes in one assignment."""
+    max_frame_bytes: int = 256 * 2**20
+    """Largest reply accepted (ZeroMQ drops larger frames before they are read)."""
+
+
+class EdgeError(RuntimeError):
+    """The learner sent something this edge will not run (the message says what)."""
+
+
+def check_runtime(runtime: Runtime, *, obs_shape, obs_dtype: str, n_actions: int,
+                  limits: RuntimeLimits) -> None:
+    """Refuse a runtime that exceeds ``limits`` or does not fit the task: too many timesteps
+    or weights, or anything but ``[1, n_actions]`` out of one observation of the task's shape."""
+    steps = getattr(runtime, "timesteps", 1)
+    if steps > limits.max_timesteps:
+        raise EdgeError(f"policy has {steps} timesteps > this edge's limit "
+                        f"{limits.max_timesteps} (--max-timesteps)")
+    tensors, _ = runtime.to_parts()
+    size = sum(t.numel() for t in tensors.values())
+    if size > limits.max_weights:
+        raise EdgeError(f"policy has {size} weights > this edge's limit {limits.max_weights} "
+                        "(--max-weights)")
+    obs = torch.zeros((1, *obs_shape), dtype=torch.uint8 if obs_dtype == "uint8"
+                      else torch.float32)
+    try:
+        out = runtime(obs)
+    except (RuntimeError, ValueError, IndexError) as e:
+        raise EdgeError(f"policy does not fit observations of shape {list(obs_shape)}: "
+                        f"{str(e).splitlines()[0][:200]}") from None
+    if tuple(out.shape) != (1, n_actions):
+        raise EdgeError(f"policy gives {list(out.shape[1:])} action values, the task has "
+                        f"{n_actions} actions")
+
+
+class Edge:
+    def __init__(self, *, connect: str, env_id: str, horizon: int, edge_id: str | None = None,
+                 secret_key: Path | None = None, server_key: Path | None = None,
+                 timeout_s: float = 10.0, log: Callable[[str], None] = print,
+                 env_options=(), limits: RuntimeLimits | None = None) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout must be > 0 seconds, got {timeout_s!r}")
+        self.connect, self.timeout_ms = connect, max(1, int(timeout_s * 1000))
+        self.edge_id = edge_id or f"edge-{uuid.uuid4().hex[:8]}"
+        self.env_id, self.horizon = env_id, horizon
+        self.limits = limits or RuntimeLimits()
+        self.log = log
+        self.keys = None
+        if secret_key is not None:
+            if server_key is None:
+                raise ValueError("--key needs --server-key (the learner's public key)")
+            public, secret = zmq.auth.load_certificate(str(secret_key))
+            server_public, _ = zmq.auth.load_certificate(str(server_key))
+            if secret is None:
+                raise ValueError(f"{secret_key} holds no secret key (use NAME.key_secret)")
+            self.keys = (public, secret, server_public)
+        self.env = make_env(env_id, horizon=horizon, options=env_options)
+        self.spaces = env_spaces(self.env)
+        self.ctx = zmq.Context()
+        self.sock = None
+        self.session: str | None = None
+        self.runtimes: dict[int, Runtime] = {}
+        self.seq = itertools.count()
+        self.policy_s = 0.0
+        self.episodes_done = 0
+
+    # --------------------------------------------------------------------- connection
+    def _open(self) -> None:
+        if self.sock is not None:
+            self.sock.close(0)
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.MAXMSGSIZE, self.limits.max_frame_bytes)
+        self.sock.setsockopt(zmq.RCVHWM, 16)
+        if self.keys is not None:
+            self.sock.curve_publickey, self.sock.curve_secretkey, self.sock.curve_serverkey = \
+                self.keys
+        self.sock.connect(self.connect)
+
+    def _request(self, msg: P.Message) -> P.AnyMessage | None:
+        """Send ``msg`` and wait for the reply; ``None`` on a time-out or a malformed reply."""
+        self.sock.send(P.encode(msg))
+        if not self.sock.poll(self.timeout_ms):
+            return None
+        try:
+            reply = P.decode(self.sock.recv(), max_bytes=self.limits.max_frame_bytes)
+        except P.ProtocolError as e:
+            self.log(f"{self.edge_id}: malformed reply from the learner ({e}); reconnecting")
+            return None
+        if isinstance(reply, P.Error):
+            self.log(f"learner refused {type(msg).__name__.lower()}: {reply.message[:200]}")
+        return reply
+
+    def _hello(self) -> bool:
+        caps = P.Capabilities(env=self.env_id, horizon=self.horizon,
+                              obs_shape=list(self.spaces.obs_shape),
+                              obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
+                              runtimes=sorted(FORMATS))
+        reply = self._request(P.Hello(edge_id=self.edge_id, capabilities=caps))
+        if isinstance(reply, P.Error):
+            raise EdgeError(f"learner refused this edge: {reply.message[:300]}")
+        if isinstance(reply, P.Welcome):
+            self.session = reply.session
+            return True
+        return False
+
+    def _connect(self, give_up_at: float) -> None:
+        while time.monotonic() < give_up_at:
+            self._open()
+            if self._hello():
+                self.log(f"{self.edge_id}: connected to {self.connect}")
+                return
+            self.log(f"{self.edge_id}: no answer from {self.connect}; retrying")
+        raise TimeoutError(f"no learner at {self.connect}")
+
+    # --------------------------------------------------------------------- work
+    def _policy(self, assign: P.Assign) -> Runtime | None:
+        version = assign.version
+        self.policy_s = 0.0
+        if version not in self.runtimes:
+            t0 = time.monotonic()
+            reply = self._request(P.GetPolicy(version=version))
+            self.policy_s = time.monotonic() - t0
+            if not isinstance(reply, P.Policy):
+                return None
+            digest = hashlib.sha256(reply.artifact).hexdigest()
+            if digest != assign.policy_hash or digest != reply.hash:
+                raise EdgeError(f"policy v{version}: its SHA-256 does not match the assignment")
+            try:
+                runtime = load_artifact(reply.artifact)
+            except ArtifactError as e:
+                raise EdgeError(f"policy v{version}: {e}") from None
+            check_runtime(runtime, obs_shape=self.spaces.obs_shape,
+                          obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
+                          limits=self.limits)
+            self.runtimes = {version: runtime}
+        return self.runtimes[version]
+
+    def _check_assign(self, a: P.Assign) -> None:
+        n = len(a.episode_ids)
+        if not (1 <= n <= self.limits.max_episodes
+                and len(a.episode_seeds) == len(a.action_seeds) == n):
+            raise EdgeError(f"assignment of {n} episodes with {len(a.episode_seeds)} reset and "
+                            f"{len(a.action_seeds)} action seeds (limit "
+                            f"{self.limits.max_episodes} episodes)")
+
+    def _episodes(self, assign: P.Assign, runtime: Runtime) -> P.Samples:
+        act = SoftmaxPolicy(runtime, beta=assign.beta, episode_seeds=assign.action_seeds)
+        ro = run_episodes([self.env], act, seeds=assign.episode_seeds,
+                          policy_version=assign.version)
+        t = ro.transitions
+        return P.Samples(edge_id=self.edge_id, session=self.session, version=assign.version,
+                         seq=next(self.seq), episode_ids=list(assign.episode_ids),
+                         policy_s=self.policy_s, returns=ro.episode_returns,
+                         lengths=ro.episode_lengths,
+                         **{k: P.pack_array(np.asarray(getattr(t, k))) for k in TRANSITION_FIELDS})
+
+    def run(self, *, max_episodes: int | None = None, reconnect_s: float = 600.0) -> int:
+        """Work until the learner has been silent (or useless) for ``reconnect_s`` seconds, or
+        ``max_episodes`` episodes are acknowledged."""
+        self._connect(time.monotonic() + reconnect_s)
+        unacked: P.Samples | None = None
+        last_useful = time.monotonic()
+        while max_episodes is None or self.episodes_done < max_episodes:
+            if time.monotonic() - last_useful > reconnect_s:
+                raise TimeoutError(f"nothing useful from {self.connect} for {reconnect_s:.0f} s")
+            msg = unacked or P.Ready(edge_id=self.edge_id, session=self.session)
+            reply = self._request(msg)
+            if reply is None or (isinstance(reply, P.Error)
+                                 and reply.code in ("not_registered", "bad_session")):
+                self._connect(time.monotonic() + reconnect_s)  # lost, or the learner restarted
+                if unacked is not None:
+                    unacked = _with_session(unacked, self.session)
+                continue
+            if unacked is not None:
+                if isinstance(reply, P.Ack) and reply.seq == unacked.seq:
+                    self.episodes_done += len(unacked.episode_ids)
+                    last_useful = time.monotonic()
+                unacked = None
+                continue
+            if isinstance(reply, P.Wait):
+                last_useful = time.monotonic()
+                time.sleep(reply.seconds)
+            elif isinstance(reply, P.Assign):
+                self._check_assign(reply)
+                runtime = self._policy(reply)
+                if runtime is not None:
+                    last_useful = time.monotonic()
+                    unacked = self._episodes(reply, runtime)
+        return self.episodes_done
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close(0)
+        self.ctx.term()
+        self.env.close()
+
+
+def _with_session(s: P.Samples, session: str) -> P.Samples:
+    import msgspec
+
+    return msgspec.structs.replace(s, session=session)

@@ -1,0 +1,178 @@
+"""Batched integrate-and-fire simulation of an SNN (docs/method.md §4, paper Eq. 16–17).
+
+Hidden layer l, ``timesteps`` steps per action, with the neuron rule of
+:mod:`rivc.runtime.neuron` (comparison, reset, initial membrane ``v0·ϑ``)::
+
+    v_l(t) = v_l(t−1) + I_l(t)        I_1(t) = c = (W_1/n_1)·x,   I_l(t) = σ·W_l·s_{l−1}(t)
+    paper:      s_l(t) = [v_l(t) > ϑ_l],  then v_l ← 0;           v_l(0) = 0
+    rate-exact: s_l(t) = [v_l(t) ≥ ϑ_l],  then v_l ← v_l − ϑ_l;   v_l(0) = ϑ_l/2
+
+How it is computed, and why it is exact:
+
+- Layer 1 sees a constant current, so its spike train has a closed form, evaluated in float64
+  from the float32 current (``t·c`` is exact there). With reset by subtraction the spikes by
+  step t are ``N(t) = clip(⌊t·c + v0⌋, 0, t)`` (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)``
+  (``>``); with reset to zero the first spike comes at the first ``j`` with ``v0 + j·c``
+  past 1, then one every ``m`` steps, ``m`` the first ``j`` with ``j·c`` past 1.
+  Hence, with ``timesteps = 2^k − 1``, rate-exact layer-1 counts equal the QNN's
+  ``round((2^k − 1)·clip(c, 0, 1))`` (up to round-half-to-even at exact half-way currents).
+- Layers l ≥ 2 are simulated in the grid's integer units (weights ``n_l·Q``, threshold ``n_l``,
+  σ a whole number), in float32 where every value is an integer (or half-integer) below 2^22
+  and float64 otherwise, so ``>`` and ``≥`` at ties are decided exactly, as on a chip.
+- Time is folded into the batch: each layer's input currents for all timesteps come from one
+  matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
+  vectorized over every neuron and observation.
+- The output layer is linear in the spikes, so it is applied once to the spike counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rivc.runtime.inputs import prepare_input
+from rivc.runtime.neuron import IFNeuron, get_neuron
+
+if TYPE_CHECKING:
+    from rivc.runtime.snn import SNN, SNNLayer
+
+_EXACT_F32 = 2**22
+"""Half-integers up to this magnitude are exact in float32 (24-bit significand)."""
+
+
+@dataclass(frozen=True)
+class SimResult:
+    p: Tensor
+    """Decoded ``P_s`` ``[N, A]`` in the QNN's units (float32)."""
+    counts: list[Tensor]
+    """Spike counts of each hidden layer, ``[N, ...]`` (float32 integers)."""
+
+
+def _rule(neuron: str | IFNeuron) -> IFNeuron:
+    return neuron if isinstance(neuron, IFNeuron) else get_neuron(neuron)
+
+
+def _apply(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
+    if layer.kind == "conv":
+        return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
+    if x.dim() > 2:
+        x = x.flatten(1)
+    return F.linear(x, weight)
+
+
+def _first_crossing(c: Tensor, bound: float, strict: bool, never: float) -> Tensor:
+    """The least ``j ≥ 1`` with ``j·c > bound`` (``strict``) or ``j·c ≥ bound``, for float64
+    ``c``; ``never`` where ``c ≤ 0``. The guess from ``bound/c`` is mended with exact products."""
+    pos = c > 0
+    safe = torch.where(pos, c, torch.ones_like(c))
+    past = (lambda x: x > bound) if strict else (lambda x: x >= bound)
+    m = torch.floor(bound / safe) + (1.0 if strict else 0.0)
+    m = m.clamp(min=1.0)
+    m = torch.where((m > 1.0) & past((m - 1.0) * safe), m - 1.0, m)
+    m = torch.where(past(m * safe), m, m + 1.0)
+    return torch.where(pos, m, torch.full_like(m, never))
+
+
+def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) -> Tensor:
+    """``N(t)``, spikes fired by step t = 1..T for a constant current ``c`` and ``ϑ = 1``.
+
+    Returns ``[T, *c.shape]`` (float32 integers). See the module docstring for the formulas.
+    """
+    rule = _rule(neuron)
+    c64 = c.to(torch.float64)
+    t = torch.arange(1, timesteps + 1, dtype=torch.float64).view(-1, *([1] * c.dim()))
+    if rule.reset == "subtract":
+        n = (torch.ceil(t * c64 + rule.v0) - 1.0) if rule.strict else torch.floor(
+            t * c64 + rule.v0)
+        return torch.minimum(n.clamp_min(0.0), t).to(torch.float32)
+    never = timesteps + 1.0
+    m = _first_crossing(c64, 1.0, rule.strict, never)
+    if rule.v0 == 0.0:
+        return torch.floor(t / m).to(torch.float32)
+    m0 = _first_crossing(c64, 1.0 - rule.v0, rule.strict, never)
+    n = torch.where(t < m0, 0.0, 1.0 + torch.floor((t - m0) / m))
+    return n.to(torch.float32)
+
+
+def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron) -> Tensor:
+    """Spike trains ``[T, ...]`` of IF neurons driven by ``current[t]`` (Eq. 16–17)."""
+    rule = _rule(neuron)
+    spikes = torch.empty_like(current)
+    v = torch.full_like(current[0], threshold * rule.v0)
+    for t in range(current.shape[0]):
+        v += current[t]
+        s = v > threshold if rule.strict else v >= threshold
+        if rule.reset == "subtract":
+            v -= s * threshold
+        else:
+            v.masked_fill_(s, 0.0)
+        spikes[t] = s
+    return spikes
+
+
+def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
+    bound = snn.sigma * layer.fan_in * float(layer.weight.abs().max()) * snn.timesteps
+    if layer.grid == 1 or bound + layer.grid < _EXACT_F32:
+        return torch.float32
+    return torch.float64
+
+
+CHUNK_ELEMENTS = 2**21
+"""Observations are simulated in chunks of about this many membrane values (timesteps ×
+observations × the largest hidden layer): the per-step updates then stay in cache. On the
+paper's CNN, 500 frames take 2.7× less time in chunks of 5 than in one batch; the result is
+bit-identical (each observation is simulated independently)."""
+
+
+def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
+    """Observations per chunk for ``snn`` on observations of shape ``obs_shape``."""
+    hw = tuple(obs_shape[1:]) if len(obs_shape) == 3 else None
+    largest = 1
+    for layer in snn.layers[:-1]:
+        out = layer.weight.shape[0]
+        if layer.kind == "conv" and hw is not None:
+            k = layer.weight.shape[-1]
+            hw = tuple((n + 2 * layer.padding - k) // layer.stride + 1 for n in hw)
+            largest = max(largest, out * hw[0] * hw[1])
+        else:
+            largest = max(largest, out)
+    return max(1, CHUNK_ELEMENTS // (snn.timesteps * largest))
+
+
+def simulate(snn: SNN, obs: Tensor) -> SimResult:
+    """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
+    obs = torch.as_tensor(obs)
+    size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
+    if len(obs) <= size:
+        return _simulate(snn, obs)
+    parts = [_simulate(snn, obs[i : i + size]) for i in range(0, len(obs), size)]
+    return SimResult(p=torch.cat([r.p for r in parts]),
+                     counts=[torch.cat(c) for c in zip(*(r.counts for r in parts))])
+
+
+def _simulate(snn: SNN, obs: Tensor) -> SimResult:
+    rule = get_neuron(snn.neuron)
+    x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias)
+    T = snn.timesteps
+    first = snn.layers[0]
+    c = _apply(first, x, first.weight / first.grid)
+    cum = first_layer_cumulative(c, T, rule)
+    spikes = torch.diff(cum, dim=0, prepend=torch.zeros_like(cum[:1]))
+    counts = [cum[-1]]
+    batch = x.shape[0]
+    for layer in snn.layers[1:-1]:
+        dtype = _hidden_dtype(snn, layer)
+        w = (snn.sigma * layer.weight).to(dtype)
+        flat = spikes.to(dtype).reshape(T * batch, *spikes.shape[2:])
+        current = _apply(layer, flat, w)
+        current = current.reshape(T, batch, *current.shape[1:])
+        spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
+        counts.append(spikes.sum(0))
+    out = snn.layers[-1]
+    total = _apply(out, counts[-1].to(torch.float64), out.weight.to(torch.float64))
+    p = (snn.sigma / out.grid) * total / T
+    return SimResult(p=p.to(torch.float32), counts=counts)

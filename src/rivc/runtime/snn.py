@@ -1,0 +1,193 @@
+"""The SNN policy θs as plain data, and its file format ``rivc-snn`` (docs/method.md §4).
+
+An :class:`SNN` holds per layer the weights on the chip's integer grid and the grid size, and
+network-wide σ, the neuron variant and the timesteps. Thresholds and scales are derived, not
+stored, so they cannot disagree with the weights:
+
+- Layer 1 receives the observation ``x`` (times ``input_scale``, and with a constant 1 appended
+  when ``input_bias``) as a constant current every step,
+  ``c = (W_1/n_1)·x`` in QNN units, and fires against ``ϑ_1 = 1``.
+- Layer l ≥ 2 is simulated in its grid's integer units: current ``σ·W_l·s_{l−1}(t)`` with the
+  integer weights ``W_l = n_l·Q(W_l)``, threshold ``ϑ_l = n_l`` (1 in QNN units).
+- The output layer accumulates and decodes to the QNN's units:
+  ``P_s = (σ/n_L)·(W_L·Σ_t s_{L−1}(t)) / timesteps``.
+
+σ must be a whole number when a spiking layer is on a grid: then every current and threshold
+of layers l ≥ 2 is an integer, a membrane can never land half-way between two spike counts,
+and the simulation decides ``>`` and ``≥`` exactly, as a chip does.
+
+File format (``.safetensors``, :mod:`rivc.runtime.formats`): tensors ``layers.<i>.weight``
+(integers on a grid: int8 when ``n ≤ 127``, i.e. k ≤ 7 bits, int32 otherwise; float32 for
+float weights) and the header metadata ``{"format": "rivc-snn", "format_version": "1",
+"snn": <JSON of everything else>}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from rivc.runtime.formats import Artifact, grid_tensor
+from rivc.runtime.neuron import IFNeuron, get_neuron
+from rivc.runtime.simulate import simulate
+
+LAYER_KINDS = ("linear", "conv")
+
+
+def _int(v, name: str, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class SNNLayer:
+    """One layer of θs: integer-valued weights on a grid of ``grid`` steps (1 = float weights)."""
+
+    kind: str
+    """``linear`` (weight ``[out, in]``) or ``conv`` (weight ``[out, in, k, k]``)."""
+    weight: Tensor
+    grid: int
+    stride: int = 1
+    padding: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in LAYER_KINDS:
+            raise ValueError(f"layer kind must be one of {LAYER_KINDS}, got {self.kind!r}")
+        if not isinstance(self.weight, Tensor):
+            raise ValueError(f"weight must be a tensor, got {type(self.weight).__name__}")
+        want = 2 if self.kind == "linear" else 4
+        if self.weight.dim() != want or self.weight.numel() == 0:
+            raise ValueError(f"{self.kind} weight must be a non-empty {want}-d tensor, got shape "
+                             f"{tuple(self.weight.shape)}")
+        if self.kind == "conv" and self.weight.shape[2] != self.weight.shape[3]:
+            raise ValueError(f"conv kernels must be square, got {tuple(self.weight.shape[2:])}")
+        _int(self.grid, "grid", 1)
+        _int(self.stride, "stride", 1)
+        _int(self.padding, "padding", 0)
+        if not self.weight.dtype.is_floating_point:
+            object.__setattr__(self, "weight", self.weight.to(torch.float32))
+        if not torch.isfinite(self.weight).all():
+            raise ValueError("SNN weights must be finite")
+        if self.grid > 1 and not torch.equal(self.weight, self.weight.round()):
+            raise ValueError("weights on a grid must be integers")
+        if self.grid > 1 and self.weight.abs().max() > self.grid:
+            raise ValueError(f"grid weights must lie in [-{self.grid}, {self.grid}]")
+
+    @property
+    def fan_in(self) -> int:
+        return self.weight[0].numel()
+
+    @property
+    def in_size(self) -> int:
+        """Input channels (conv) or features (linear)."""
+        return int(self.weight.shape[1])
+
+    @property
+    def out_size(self) -> int:
+        return int(self.weight.shape[0])
+
+
+def check_chain(layers: tuple[SNNLayer, ...]) -> None:
+    """Raise a ``ValueError`` when consecutive layers' sizes do not fit together: a conv's input
+    channels must be the previous conv's outputs, a linear layer's inputs the previous linear
+    layer's outputs or a whole number of the previous conv's channel maps; convs come first."""
+    for i in range(1, len(layers)):
+        prev, cur = layers[i - 1], layers[i]
+        if cur.kind == "conv" and prev.kind != "conv":
+            raise ValueError(f"layer {i} is a convolution after a linear layer")
+        if cur.kind == prev.kind and cur.in_size != prev.out_size:
+            raise ValueError(f"layer {i} takes {cur.in_size} inputs, layer {i - 1} gives "
+                             f"{prev.out_size}")
+        if cur.kind == "linear" and prev.kind == "conv" and cur.in_size % prev.out_size:
+            raise ValueError(f"layer {i} takes {cur.in_size} inputs, not a whole number of "
+                             f"layer {i - 1}'s {prev.out_size} channel maps")
+
+
+@dataclass(frozen=True)
+class SNN(Artifact):
+    """An integrate-and-fire SNN policy; ``snn(obs[N, ...]) -> P_s[N, A]``."""
+
+    FORMAT = "rivc-snn"
+    SPEC_KEY = "snn"
+
+    layers: tuple[SNNLayer, ...]
+    sigma: float
+    neuron: str
+    timesteps: int
+    profile: str = "ideal"
+    input_scale: float = 1.0
+    """The observation is multiplied by this before layer 1 (1/255 for uint8 frames)."""
+    input_bias: bool = False
+    """Layer 1 reads one more input fixed at 1 (a first-layer bias as an input neuron)."""
+    meta: dict = field(default_factory=dict, compare=False)
+    """Free-form JSON-able facts (bits of the QNN, observation shape, ...)."""
+
+    def __post_init__(self) -> None:
+        get_neuron(self.neuron)
+        if not isinstance(self.layers, tuple) or len(self.layers) < 2:
+            raise ValueError("an SNN needs at least one hidden layer and an output layer")
+        check_chain(self.layers)
+        _int(self.timesteps, "timesteps", 1)
+        for name in ("sigma", "input_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                    and 0 < v < float("inf")):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if any(la.grid > 1 for la in self.layers[1:-1]) and not float(self.sigma).is_integer():
+            raise ValueError(
+                f"sigma must be a whole number for an SNN on a weight grid, got {self.sigma!r}: "
+                "with a fractional σ a membrane can land exactly half-way between two spike "
+                "counts and the simulation would no longer be exact")
+
+    @property
+    def neuron_rule(self) -> IFNeuron:
+        return get_neuron(self.neuron)
+
+    @property
+    def n_actions(self) -> int:
+        return self.layers[-1].out_size
+
+    @property
+    def thresholds(self) -> tuple[float, ...]:
+        """ϑ_l of each hidden layer in the units it is simulated in (1, then n_l)."""
+        return (1.0,) + tuple(float(layer.grid) for layer in self.layers[1:-1])
+
+    def __call__(self, obs: Tensor) -> Tensor:
+        return simulate(self, obs).p
+
+    def spike_counts(self, obs: Tensor) -> list[Tensor]:
+        """Spike count of every hidden neuron over the timesteps, layer by layer."""
+        return simulate(self, obs).counts
+
+    def to_parts(self) -> tuple[dict[str, Tensor], dict]:
+        tensors = {f"layers.{i}.weight": grid_tensor(la.weight.detach().cpu(), la.grid)
+                   for i, la in enumerate(self.layers)}
+        spec = {
+            "layers": [{"kind": la.kind, "grid": la.grid, "stride": la.stride,
+                        "padding": la.padding} for la in self.layers],
+            "sigma": self.sigma, "neuron": self.neuron, "timesteps": self.timesteps,
+            "profile": self.profile, "input_scale": self.input_scale,
+            "input_bias": self.input_bias, "meta": self.meta,
+        }
+        return tensors, spec
+
+    @classmethod
+    def from_parts(cls, tensors: dict[str, Tensor], spec: dict) -> SNN:
+        specs = spec["layers"]
+        if not isinstance(specs, list) or len(specs) != len(tensors):
+            raise ValueError(f"spec lists {len(specs) if isinstance(specs, list) else '?'} "
+                             f"layers, the file holds {len(tensors)} tensors")
+        layers = tuple(
+            SNNLayer(kind=s["kind"], weight=tensors[f"layers.{i}.weight"].to(torch.float32),
+                     grid=s["grid"], stride=s["stride"], padding=s["padding"])
+            for i, s in enumerate(specs)
+        )
+        meta = spec.get("meta", {})
+        return cls(layers=layers, sigma=spec["sigma"], neuron=spec["neuron"],
+                   timesteps=spec["timesteps"], profile=str(spec["profile"]),
+                   input_scale=spec.get("input_scale", 1.0),
+                   input_bias=bool(spec.get("input_bias", False)),
+                   meta=meta if isinstance(meta, dict) else {})
