@@ -158,6 +158,18 @@ def test_torque_goes_off_on_an_exception_inside_step(config, emu, error):
     env.close()
 
 
+def test_torque_goes_off_after_a_transaction_cut_short(config, emu):
+    """Ctrl-C in the middle of a servo read leaves the SDK's port marked busy; the stop must
+    still reach every servo."""
+    env = PanTiltRobotEnv(config=config)
+    env.reset(seed=0)
+    for bus in env.buses:
+        bus.port.is_using = True  # what an interrupted txRxPacket leaves behind
+    env.emergency_stop()
+    assert torque(emu) == dict.fromkeys(IDS, 0)
+    env.close()
+
+
 def test_ctrl_c_in_a_real_process_turns_the_torque_off(config, emu):
     script = ("import sys, time\n"
               "from rivc.envs.robot.env import PanTiltRobotEnv\n"

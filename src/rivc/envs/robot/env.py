@@ -134,6 +134,8 @@ class PanTiltRobotEnv(gym.Env):
     def emergency_stop(self) -> list[str]:
         """Torque off every servo (best effort); the servos that could not be reached."""
         failures = []
+        for bus in self.buses:
+            bus.recover()
         for role, j in self.joints.items():
             try:
                 self.bus_of[role].torque(j, False)

@@ -171,6 +171,14 @@ class ServoBus:
             raise ServoError(f"present positions from {self.port_name}: the sync read failed "
                              f"{self.retries} times although every servo answers a ping")
 
+    def recover(self) -> None:
+        """Make the port usable again after a transaction that was cut short: Ctrl-C in the
+        middle of a read leaves the SDK's port marked busy (every later packet would get
+        ``COMM_PORT_BUSY``) and half a reply in the input buffer."""
+        with self.lock:
+            self.port.is_using = False
+            self.port.clearPort()
+
     def close(self, *, torque_off: bool = True) -> list[str]:
         """Torque off every joint (best effort: the failures are returned) and close the port."""
         failures = []
@@ -178,6 +186,7 @@ class ServoBus:
             return failures
         with self.lock:
             if torque_off:
+                self.recover()
                 for j in self.joints:
                     try:
                         self.torque(j, False)
