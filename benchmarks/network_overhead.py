@@ -18,10 +18,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rivc.learn.config import preset
+from rivc.learn.config import preset, resolve
 from rivc.learn.convert import convert
 from rivc.learn.learners import build_net
 from rivc.learn.run import read_metrics
+from rivc.runtime.collector import TaskSpaces
 
 
 def rivc(*args) -> subprocess.Popen:
@@ -59,7 +60,7 @@ def main() -> None:
         for e in edges:
             e.wait()
         lr, nr = read_metrics(local), read_metrics(net)
-    qnet = build_net(cfg, (4,), 2)
+    qnet = build_net(resolve(cfg), TaskSpaces((4,), "float32", 2))
     size = len(convert(qnet, timesteps=15).to_bytes())
     upload = sum(r["bytes_in"] for r in nr) / sum(r["collect_s"] for r in nr)
     print(f"in-process: {per_iteration(lr):.3f} s/iteration (collect "

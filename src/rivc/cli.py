@@ -60,10 +60,6 @@ def _config_options(p: argparse.ArgumentParser) -> None:
                 shown=preset("cartpole-quick"), skip=CONFIG_SKIP)
 
 
-def _build_train(p: argparse.ArgumentParser) -> None:
-    _config_options(p)
-
-
 def _build_serve(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("network")
     g.add_argument("--bind", default="tcp://127.0.0.1:5555",
@@ -310,7 +306,8 @@ def _build_robot(sub) -> None:
 
 COMMANDS: dict[str, tuple[str, str, Callable, Callable]] = {
     "train": ("train a policy (default: the cartpole-quick preset)",
-              "Run Algorithm 1; every sample is collected by the SNN.", _build_train, _cmd_train),
+              "Run Algorithm 1; every sample is collected by the SNN.", _config_options,
+              _cmd_train),
     "eval": ("run a saved SNN (and its QNN) policy for N episodes",
              "Episodes with the run's saved SNN and QNN policies, the rewards of each, and the "
              "argmax agreement on the SNN's states.", _build_eval, _cmd_eval),

@@ -46,9 +46,10 @@ def check_ranges(obj) -> None:
         if lo is None and hi is None:
             continue
         v = getattr(obj, f.name)
-        want_int = "int" in str(hints[f.name]) and "float" not in str(hints[f.name])
-        if v is None and "None" in str(hints[f.name]):
+        kinds = typing.get_args(hints[f.name]) or (hints[f.name],)  # X | None → (X, None)
+        if v is None and type(None) in kinds:
             continue
+        want_int = int in kinds and float not in kinds
         ok_type = isinstance(v, int) if want_int else isinstance(v, (int, float))
         if isinstance(v, bool) or not ok_type or not math.isfinite(v):
             kind = "an integer" if want_int else "a finite number"

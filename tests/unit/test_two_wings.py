@@ -29,7 +29,6 @@ def test_qnn_and_snn_weights_are_the_same_integers_on_the_paper_cnn(bits, seed):
     n = grid_steps(bits)
     for layer, s in zip(net.layers, snn.layers):
         q = layer.quantized_weight().detach()
-        assert torch.equal(q * n, s.weight) or torch.equal(torch.round(q * n), s.weight)
         assert torch.equal(torch.round(q * n), s.weight)  # every one of the 2.5 M weights
 
 

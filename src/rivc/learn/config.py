@@ -16,12 +16,12 @@ from dataclasses import dataclass, field, fields
 
 from rivc.learn.chips import PROFILES, default_timesteps, get_profile
 from rivc.learn.methods import METHODS as _METHODS
-from rivc.learn.methods import Method, get_method
+from rivc.learn.methods import get_method
 from rivc.learn.nets import parse_convs
 from rivc.learn.quant import FLOAT_BITS
 from rivc.learn.rstdp import RSTDPConfig
 from rivc.runtime.neuron import NEURONS
-from rivc.task import TaskConfig, check_ranges, check_task, setting
+from rivc.task import TaskConfig, check_task, setting
 
 METHODS = tuple(_METHODS)
 """Training methods (docs/method.md §7), see :mod:`rivc.learn.methods`."""
@@ -80,10 +80,6 @@ class TrainConfig(TaskConfig):
         _validate(self)
 
     @property
-    def method_spec(self) -> Method:
-        return get_method(self.method)
-
-    @property
     def capacity(self) -> int:
         """U, with the paper's default ``5·E·T``."""
         if self.buffer_size is not None:
@@ -133,8 +129,7 @@ def _need(ok: bool, msg: str) -> None:
 
 def _validate(c: TrainConfig) -> None:
     _need(c.method in METHODS, f"method must be one of {METHODS}, got {c.method!r}")
-    check_task(c)
-    check_ranges(c)
+    check_task(c)  # the task's settings and every field's declared range
     if get_method(c.method).quantized:
         _need(float(c.sigma).is_integer(),
               f"sigma must be a whole number for the quantized methods, got {c.sigma!r}: with a "

@@ -88,12 +88,11 @@ def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
                     chunk: int | None = None) -> torch.Tensor:
     """Targets ``y`` for all of D with θ⁻ = the current θf (no noise), docs/method.md §3.
 
-    CVI with the resolved config's α (0 for ``rivc-no-gio``) or the DQN max target
-    (``drl2snn``), as the method says. D goes through the network in chunks (default: about
-    2^24 input values, e.g. 792 camera frames).
+    CVI with the config's α — resolved (:func:`rivc.learn.config.resolve`), so 0 for
+    ``rivc-no-gio`` — or the DQN max target (``drl2snn``), as the method says. D goes through
+    the network in chunks (default: about 2^24 input values, e.g. 792 camera frames).
     """
     method = get_method(cfg.method)
-    alpha = cfg.alpha if method.gio else 0.0
     if chunk is None:
         chunk = max(256, 2**24 // max(1, data["obs"][0].numel()))
     ys = []
@@ -108,7 +107,7 @@ def compute_targets(qnet: QNet, data: dict[str, torch.Tensor], cfg: TrainConfig,
         ys.append(cvi_targets(
             p_next=p_next, p_now=qnet(data["obs"][sl]),
             actions=data["actions"][sl], rewards=rewards,
-            terminated=data["terminated"][sl], alpha=alpha, beta=cfg.beta, gamma=cfg.gamma,
+            terminated=data["terminated"][sl], alpha=cfg.alpha, beta=cfg.beta, gamma=cfg.gamma,
         ))
     return torch.cat(ys)
 

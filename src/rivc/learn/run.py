@@ -108,7 +108,8 @@ def checkpoint_iteration(ckpt: Path) -> int:
 
 def load_checkpoint(learner: Learner, ckpt: Path) -> int:
     """Restore the learner's state and D from ``ckpt``; returns the iteration it completed.
-    :class:`CheckpointError` naming the damaged file, with the learner left as it was."""
+    :class:`CheckpointError` naming the damaged file (the learner's weights may then be half
+    loaded: :func:`restore` loads an older checkpoint over them, or stops the run)."""
     iteration = checkpoint_iteration(ckpt)
     try:
         buffer = ReplayBuffer.load(ckpt / "buffer.npz")

@@ -124,7 +124,6 @@ class NetworkCollector:
         self.sock.setsockopt(zmq.SNDHWM, RCVHWM)
         self.sock.setsockopt(zmq.HEARTBEAT_IVL, 5000)
         self.sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 30000)
-        self.sock.setsockopt(zmq.ROUTER_MANDATORY, 0)
         if keys_dir is not None:
             self._secure(Path(keys_dir))
         try:
@@ -215,12 +214,12 @@ class NetworkCollector:
         if not self.sock.poll(timeout_ms):
             return
         frames = self.sock.recv_multipart(copy=False)
-        self.stats["bytes_in"] += sum(len(f.bytes) for f in frames)
+        self.stats["bytes_in"] += sum(f.buffer.nbytes for f in frames)
         identity = frames[0].bytes
         try:
             if len(frames) != 2:
                 raise P.ProtocolError("malformed", f"expected one frame, got {len(frames) - 1}")
-            msg = P.decode(frames[1].bytes, max_bytes=self.max_frame_bytes)
+            msg = P.decode(frames[1].buffer, max_bytes=self.max_frame_bytes)
             reply = self._handle(identity, msg, self._key_name(frames[1]))
         except P.ProtocolError as e:
             self.rejected[e.code] += 1

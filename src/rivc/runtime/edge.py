@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import torch
 import zmq
@@ -246,6 +247,4 @@ class Edge:
 
 
 def _with_session(s: P.Samples, session: str) -> P.Samples:
-    import msgspec
-
     return msgspec.structs.replace(s, session=session)
