@@ -26,7 +26,7 @@ from rivc.envs.visual_servo import VisualServoEnv
 from rivc.learn.convert import convert
 from rivc.learn.nets import cnn, parse_convs
 
-sim = importlib.import_module("rivc.snn.simulate")  # the module; rivc.snn.simulate is a function
+sim = importlib.import_module("rivc.runtime.simulate")
 
 NETS = {
     "quick (8x8s4, 16x4s2, FC 64)": (("8x8s4", "16x4s2"), (64,)),

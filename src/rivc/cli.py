@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from rivc.extras import MissingExtra
 from rivc.options import add_options, given
 from rivc.task import TaskConfig
 
@@ -105,6 +106,13 @@ def _build_edge(p: argparse.ArgumentParser) -> None:
                    help="refuse policies with more SNN timesteps per action [default: 4095]")
     p.add_argument("--max-weights", type=_positive(int, "--max-weights"), default=20_000_000,
                    help="refuse policies with more weights [default: 20000000]")
+    p.add_argument("--max-neuron-steps", type=_positive(int, "--max-neuron-steps"),
+                   default=2**26, help="refuse policies needing more timesteps × neurons per "
+                                       "action (~24 bytes each) [default: 2^26]")
+    p.add_argument("--runtime", choices=("sim", "akida"), default="sim",
+                   help="sim: rivc's SNN simulator; akida: the Akida engine runs the learner's "
+                        "Akida models (on a board when akida.devices() lists one, else in "
+                        "software; extra akida) [default: sim]")
 
 
 def _build_eval(p: argparse.ArgumentParser) -> None:
@@ -219,12 +227,17 @@ def _cmd_edge(args: argparse.Namespace) -> int:
 
     task = TaskConfig(**given(args, TaskConfig))
     check_endpoint(args.connect, bind=False)
+    if args.runtime == "akida":
+        from rivc.extras import require
+
+        require("akida", "akida", purpose="rivc edge --runtime akida")
     edge = Edge(connect=args.connect, env_id=task.env, horizon=task.horizon,
                 edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
                 timeout_s=args.timeout, log=lambda s: print(s, flush=True),
                 env_options=task.env_options,
                 limits=RuntimeLimits(max_timesteps=args.max_timesteps,
-                                     max_weights=args.max_weights))
+                                     max_weights=args.max_weights, runtime=args.runtime,
+                                     max_neuron_steps=args.max_neuron_steps))
     try:
         n = edge.run(max_episodes=args.max_episodes, reconnect_s=args.give_up)
     except TimeoutError as e:
@@ -298,6 +311,18 @@ def _cmd_robot(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _build_deploy(p: argparse.ArgumentParser) -> None:
+    from rivc.deploy.commands import add_arguments
+
+    add_arguments(p)
+
+
+def _cmd_deploy(args: argparse.Namespace) -> int:
+    from rivc.deploy.commands import run
+
+    return run(args)
+
+
 def _build_robot(sub) -> None:
     from rivc.envs.robot.bench import add_robot_parser
 
@@ -328,6 +353,11 @@ COMMANDS: dict[str, tuple[str, str, Callable, Callable]] = {
                 "The paper's method comparison: runs each (method, seed) into "
                 "OUT/<method>__<seed>, reusing or resuming runs already there, then writes "
                 "summary.md, summary.json and comparison.png.", _build_compare, _cmd_compare),
+    "deploy": ("take a run to a neurochip: fit check, Akida / NIR / ONNX export, hardware report",
+               "check: does θq map onto the chip, layer by layer; akida: the Akida model "
+               "(.fbz); nir: θs as a NIR graph; onnx: the FPNN/QNN for a CPU; report: latency, "
+               "operations and energy per action of every target (docs/deploy.md).",
+               _build_deploy, _cmd_deploy),
     "robot": ("bench commands for the real pan/tilt robot (docs/robot.md)", "", None, _cmd_robot),
 }
 
@@ -359,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     run = COMMANDS[args.command][3]
     try:
         return run(args)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MissingExtra) as e:
         print(f"rivc {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

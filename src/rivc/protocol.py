@@ -224,6 +224,13 @@ def _short(v: object) -> str:
     return r if len(r) <= 40 else r[:37] + "..."
 
 
+def clean(text: str, limit: int = 300) -> str:
+    """``text`` safe for a log line: control characters escaped, at most ``limit`` chars (what
+    a peer sent is never written raw to a terminal or log, by either wing)."""
+    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+    return out if len(out) <= limit else out[: limit - 3] + "..."
+
+
 def pack_array(a: np.ndarray) -> Array:
     a = np.ascontiguousarray(a)
     return Array(dtype=a.dtype.name, shape=list(a.shape), data=a.tobytes())

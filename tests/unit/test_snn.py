@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from rivc.learn.convert import agreement_rate, convert
-from rivc.learn.nets import mlp
+from rivc.learn.nets import cnn, mlp
 from rivc.learn.quant import activation_levels, relu_q
 from rivc.runtime.simulate import first_layer_cumulative, if_layer
 from rivc.runtime.snn import SNN, SNNLayer
@@ -126,8 +126,13 @@ def test_akd1000_profile_requantizes_to_the_chip():
     torch.manual_seed(0)
     net = mlp(4, (32, 32), 2, bits=8)
     snn = convert(net, profile="akd1000")
-    assert [layer.grid for layer in snn.layers] == [255, 15, 15]
+    # Akida's signed 4-bit weights hold the 3-bit DoReFa grid (n = 7), its 8-bit input
+    # convolution the 7-bit one (n = 127); a first fully connected layer has 4-bit weights
+    assert [layer.grid for layer in snn.layers] == [7, 7, 7]
     assert snn.timesteps == 15
+    conv = convert(cnn((3, 12, 12), 2, convs=((4, 3, 2),), hidden=(8,), bits=8),
+                   profile="akd1000")
+    assert [layer.grid for layer in conv.layers] == [127, 7, 7]
     assert convert(net).timesteps == 255
     with pytest.raises(ValueError, match="unknown chip profile 'loihi'"):
         convert(net, profile="loihi")

@@ -1,9 +1,17 @@
-"""Chip profiles (docs/method.md §4): the weight grid and activation resolution an SNN may use.
+"""Chip profiles (docs/method.md §4, docs/deploy.md): the weight grid and activation
+resolution an SNN may use.
 
-A profile says how many bits the chip gives the input layer's weights, the hidden layers'
-weights and the activations. A QNN trained with more bits than the chip has is re-quantized to
-the chip's grid at conversion (the loss the paper's bit sweep measures); the activation bits set
-the default number of timesteps, ``2^bits − 1``.
+A profile says how many bits of the DoReFa grid (``Q(w) = (2j − n)/n``, ``n = 2^k − 1``) the chip
+holds for the input layer's weights, every other layer's weights and the activations. A QNN
+trained with more bits than the chip has is re-quantized to the chip's grid at conversion (the
+loss the paper's bit sweep measures); training with the profile (``rivc train --profile``)
+builds the QNN on the chip's grids from the start, so that nothing is re-quantized. The
+activation bits set the default number of timesteps, ``2^bits − 1``.
+
+DoReFa's k-bit grid is the ``2^k`` odd integers ``n·Q`` in ``[−n, n]``; a chip whose k-bit
+weights are the signed integers ``|w| ≤ 2^(k−1) − 1`` (Akida) holds the DoReFa grid of k − 1
+bits, so the ``akd1000`` profile's 4-bit hidden weights are a 3-bit DoReFa grid and its 8-bit
+input convolution a 7-bit one.
 """
 
 from __future__ import annotations
@@ -29,6 +37,27 @@ class ChipProfile:
     activation_bits: int | None
     """Activation (spike-count) bits; the default timesteps are ``2^bits − 1``."""
     description: str = ""
+    vector_input_weight_bits: int | None = None
+    """Weight bits of a first *fully connected* layer (flat observations), when the chip gives
+    it fewer than ``input_weight_bits`` (which then means a first convolution on frames)."""
+    quantized_vector_input: bool = False
+    """Flat observations reach the chip as signed integers ``±L`` (per-feature bounds)."""
+
+    def layer_bits(self, bits: int, kinds: tuple[str, ...]) -> tuple[int, ...]:
+        """Weight bits of each layer (``conv`` / ``linear``) of a ``bits``-bit QNN on this chip."""
+        out = []
+        for i, kind in enumerate(kinds):
+            limit = self.weight_bits
+            if i == 0:
+                limit = (self.vector_input_weight_bits
+                         if kind == "linear" and self.vector_input_weight_bits is not None
+                         else self.input_weight_bits)
+            out.append(bits if limit is None else min(bits, limit))
+        return tuple(out)
+
+    def activation(self, bits: int) -> int:
+        """Activation bits of a ``bits``-bit QNN on this chip."""
+        return bits if self.activation_bits is None else min(bits, self.activation_bits)
 
 
 PROFILES: dict[str, ChipProfile] = {
@@ -41,11 +70,14 @@ PROFILES: dict[str, ChipProfile] = {
     ),
     "akd1000": ChipProfile(
         "akd1000",
-        8,
+        7,
+        3,
         4,
-        4,
-        "BrainChip Akida AKD1000 (Akida v1) limits: input-layer weights <= 8 bits, hidden "
-        "weights <= 4 bits, activations <= 4 bits (the chip's 8-bit input is not simulated)",
+        "BrainChip Akida AKD1000 (Akida v1): an 8-bit input convolution on uint8 frames (a "
+        "7-bit DoReFa grid), 4-bit weights elsewhere (3-bit DoReFa), 4-bit activations, flat "
+        "observations as signed 4-bit input data",
+        vector_input_weight_bits=3,
+        quantized_vector_input=True,
     ),
 }
 

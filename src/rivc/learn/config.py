@@ -26,6 +26,9 @@ from rivc.task import TaskConfig, check_task, setting
 METHODS = tuple(_METHODS)
 """Training methods (docs/method.md §7), see :mod:`rivc.learn.methods`."""
 
+RUNTIMES = ("sim", "akida")
+"""What runs the behaviour policy: ``sim`` (rivc's SNN simulator) or ``akida`` (the engine)."""
+
 MAX_TIMESTEPS = 4095
 """Largest SNN timesteps per action accepted by default (2^12 − 1)."""
 
@@ -60,7 +63,12 @@ class TrainConfig(TaskConfig):
                                  hi=100_000_000)
     lr: float = _f(1e-3, "Adam learning rate on θf", lo=0, hi=1, open_lo=True)
     neuron: str = _f("rate-exact", f"IF neuron variant, one of {NEURONS}")
-    profile: str = _f("ideal", f"chip profile, one of {tuple(PROFILES)}")
+    profile: str = _f("ideal", f"chip profile, one of {tuple(PROFILES)}; training builds the "
+                               "QNN on the profile's grids (docs/deploy.md)")
+    runtime: str = _f("sim", f"what runs the behaviour policy, one of {RUNTIMES}: rivc's "
+                             "simulator, or the Akida engine (profile akd1000, extra akida)")
+    input_bounds: tuple[float, ...] = _f((), "per-feature bounds b of flat observations for a "
+                                             "profile with quantized inputs; empty: 1 each")
     timesteps: int | None = _f(None, "SNN timesteps per action; default 2^k − 1 (at most 255)",
                                lo=1, hi=MAX_TIMESTEPS)
     norm_percentile: float = _f(99.9, "percentile of activations that DRL2SNN's normalization "
@@ -99,7 +107,7 @@ class TrainConfig(TaskConfig):
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        for key in ("hidden", "convs", "env_options"):
+        for key in ("hidden", "convs", "env_options", "input_bounds"):
             d[key] = list(d[key])
         return d
 
@@ -112,7 +120,7 @@ class TrainConfig(TaskConfig):
         if unknown:
             raise ValueError(f"unknown config keys {unknown}; known: {sorted(known)}")
         d = dict(d)
-        for key in ("hidden", "convs", "env_options"):
+        for key in ("hidden", "convs", "env_options", "input_bounds"):
             if key in d:
                 if not isinstance(d[key], (list, tuple)):
                     raise ValueError(f"{key} must be a list, got {d[key]!r}")
@@ -144,6 +152,14 @@ def _validate(c: TrainConfig) -> None:
     parse_convs(c.convs)
     _need(c.neuron in NEURONS, f"neuron must be one of {NEURONS}, got {c.neuron!r}")
     _need(c.profile in PROFILES, f"profile must be one of {tuple(PROFILES)}, got {c.profile!r}")
+    _need(c.runtime in RUNTIMES, f"runtime must be one of {RUNTIMES}, got {c.runtime!r}")
+    _need(c.runtime != "akida" or (c.profile == "akd1000" and get_method(c.method).quantized),
+          f"runtime akida needs profile akd1000 and a chip method (rivc, rivc-no-gio), got "
+          f"profile {c.profile!r}, method {c.method!r}")
+    _need(isinstance(c.input_bounds, tuple) and all(
+        isinstance(b, (int, float)) and not isinstance(b, bool) and 0 < b < float("inf")
+        for b in c.input_bounds),
+          f"input_bounds must be finite numbers > 0, got {c.input_bounds!r}")
     _need(isinstance(c.preset, str), f"preset must be a name, got {c.preset!r}")
     _need(isinstance(c.rstdp, RSTDPConfig), "rstdp must be an RSTDPConfig")
     check_device(c.device)
@@ -168,6 +184,19 @@ def check_device(device: str) -> None:
     _need(index is None or int(index) < count,
           f"device {device} is not available: torch sees {count} CUDA GPU(s), cuda:0.."
           f"cuda:{count - 1}")
+
+
+def chip_input_bounds(cfg: TrainConfig, obs_shape: tuple[int, ...]) -> tuple[float, ...] | None:
+    """The per-feature bounds ``b`` of quantized flat observations under the config's profile
+    (the config's ``input_bounds``, else 1 for every feature: the tasks' observations are
+    already scaled to about [−1, 1] at the edge, :data:`rivc.envs.registry.OBS_SCALE`), or
+    ``None`` when the chip reads the observation as it is (``ideal``; camera frames)."""
+    if not get_profile(cfg.profile).quantized_vector_input or len(obs_shape) != 1:
+        return None
+    bounds = cfg.input_bounds or (1.0,) * obs_shape[0]
+    _need(len(bounds) == obs_shape[0], f"input_bounds gives {len(bounds)} features, the "
+          f"task's observations have {obs_shape[0]}")
+    return tuple(float(b) for b in bounds)
 
 
 def chip_timesteps(cfg: TrainConfig) -> int:
@@ -195,6 +224,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     return cfg.replace(**changes)
 
 
+AKIDA_CONVS = ("16x3s2", "32x3s2p1", "64x3s2p1", "64x3s1p1")
+"""The paper-sized Akida-mappable stack: 84² → 41² → 21² → 11² → 11², then FC 256, 256 (FC1 has
+1.98 M weights, the paper CNN's 2.36 M)."""
+
 PRESETS: dict[str, dict] = {
     # Paper Table 2, the defaults themselves: C = 1000 epochs is meant for a GPU.
     "paper": {},
@@ -213,6 +246,20 @@ PRESETS: dict[str, dict] = {
     "pan-tilt-quick": dict(env="PanTilt-v0", horizon=30, convs=("8x8s4", "16x4s2"),
                            hidden=(64,), epochs=10, iterations=20, buffer_size=1500,
                            reward_scale=1 / 42),
+    # Akida-mappable CNNs (docs/deploy.md): 3×3 convolutions only, stride 2 with 'same'
+    # padding on odd sizes (84 → 41 → 21 → 11), trained on the akd1000 profile's grids so that
+    # the Akida model is θq exactly. The quick ones match the quick presets' size.
+    "visual-servo-akida-quick": dict(env="VisualServo-v0", horizon=50, profile="akd1000",
+                                     convs=("8x3s2", "16x3s2p1", "16x3s2p1"), hidden=(64,),
+                                     epochs=10, iterations=20, buffer_size=2500,
+                                     reward_scale=1 / 42),
+    "pan-tilt-akida-quick": dict(env="PanTilt-v0", horizon=30, profile="akd1000",
+                                 convs=("8x3s2", "16x3s2p1", "16x3s2p1"), hidden=(64,),
+                                 epochs=10, iterations=20, buffer_size=1500, reward_scale=1 / 42),
+    "visual-servo-akida-paper": dict(env="VisualServo-v0", horizon=50, profile="akd1000",
+                                     convs=AKIDA_CONVS, reward_scale=1 / 42),
+    "pan-tilt-akida-paper": dict(env="PanTilt-v0", horizon=30, iterations=30, profile="akd1000",
+                                 convs=AKIDA_CONVS, reward_scale=1 / 42),
     # For tests: a few seconds.
     "tiny": dict(hidden=(32, 32), epochs=2, iterations=2, episodes=2, horizon=20),
 }

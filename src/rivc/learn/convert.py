@@ -51,16 +51,16 @@ def convert(
     get_neuron(neuron)
     if timesteps is not None and (not isinstance(timesteps, int) or timesteps < 1):
         raise ValueError(f"timesteps must be a positive integer or None, got {timesteps!r}")
+    kinds = tuple("conv" if isinstance(la, QConv2d) else "linear" for la in qnet.layers)
     layers = []
-    for i, layer in enumerate(qnet.layers):
-        limit = chip.input_weight_bits if i == 0 else chip.weight_bits
-        bits = layer.bits if limit is None else min(layer.bits, limit)
+    for layer, limit in zip(qnet.layers, chip.layer_bits(FLOAT_BITS, kinds)):
+        bits = min(layer.bits, limit)
         w, grid = _grid_weight(layer.weight, bits)
         if isinstance(layer, QConv2d):
             layers.append(SNNLayer("conv", w, grid, layer.stride, layer.padding))
         else:
             layers.append(SNNLayer("linear", w, grid))
-    act_bits = qnet.bits if chip.activation_bits is None else min(qnet.bits, chip.activation_bits)
+    act_bits = chip.activation(qnet.bits)
     return SNN(
         layers=tuple(layers),
         sigma=qnet.sigma,
@@ -69,6 +69,8 @@ def convert(
         profile=chip.name,
         input_scale=qnet.input_scale,
         input_bias=qnet.input_bias,
+        input_bounds=qnet.input_bounds,
+        input_levels=qnet.input_levels,
         meta={"qnn_bits": qnet.bits},
     )
 

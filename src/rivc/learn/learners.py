@@ -23,12 +23,14 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from rivc.learn.buffer import ReplayBuffer
-from rivc.learn.config import TrainConfig
+from rivc.learn.chips import get_profile
+from rivc.learn.config import TrainConfig, chip_input_bounds
 from rivc.learn.convert import agreement_rate, convert, fpnn_runtime
 from rivc.learn.cvi import cvi_targets, dqn_targets, td_loss
 from rivc.learn.methods import Method, get_method
 from rivc.learn.nets import QNet, cnn, mlp, parse_convs
 from rivc.learn.normalize import normalize
+from rivc.learn.quant import FLOAT_BITS
 from rivc.learn.rstdp import returns_to_go, rstdp_delta, rstdp_step
 from rivc.runtime.collector import PolicyArtifact, Runtime, TaskSpaces
 from rivc.runtime.rstdp_net import RSTDPNet
@@ -159,17 +161,25 @@ def build_net(cfg: TrainConfig, spaces: TaskSpaces) -> QNet:
     """The network the (resolved) config trains: a k-bit QNN, or fp32 (k = 32).
 
     Flat observations get the MLP (``cfg.hidden``), images ``[C, H, W]`` the CNN
-    (``cfg.convs``, then ``cfg.hidden``).
+    (``cfg.convs``, then ``cfg.hidden``). A quantized net is built on the chip profile's grids
+    (each layer's weight bits, the activation bits, quantized flat inputs), so that the QNN the
+    learner trains is the one the chip runs.
     """
     method = get_method(cfg.method)
-    kw = dict(bits=cfg.bits, sigma=cfg.sigma, activation=method.activation,
-              input_scale=input_scale(spaces.obs_dtype), input_bias=method.input_bias)
     obs_shape = tuple(spaces.obs_shape)
+    chip = get_profile(cfg.profile)
+    convs = parse_convs(cfg.convs) if len(obs_shape) == 3 else ()
+    kinds = ("conv",) * len(convs) + ("linear",) * (len(cfg.hidden) + 1)
+    quantized = method.quantized and cfg.bits < FLOAT_BITS
+    kw = dict(bits=chip.activation(cfg.bits) if quantized else cfg.bits, sigma=cfg.sigma,
+              activation=method.activation, input_scale=input_scale(spaces.obs_dtype),
+              input_bias=method.input_bias,
+              layer_bits=chip.layer_bits(cfg.bits, kinds) if quantized else None)
     if len(obs_shape) == 1:
-        return mlp(obs_shape[0], cfg.hidden, spaces.n_actions, **kw)
+        return mlp(obs_shape[0], cfg.hidden, spaces.n_actions,
+                   input_bounds=chip_input_bounds(cfg, obs_shape) if quantized else None, **kw)
     if len(obs_shape) == 3:
-        return cnn(obs_shape, spaces.n_actions, convs=parse_convs(cfg.convs),
-                   hidden=cfg.hidden, **kw)
+        return cnn(obs_shape, spaces.n_actions, convs=convs, hidden=cfg.hidden, **kw)
     raise ValueError(f"observations must be flat [D] or images [C, H, W], got shape {obs_shape}")
 
 
@@ -202,6 +212,7 @@ class GradientLearner:
         self.buffer = ReplayBuffer(capacity=cfg.capacity, obs_shape=spaces.obs_shape,
                                    obs_dtype=spaces.obs_dtype)
         self._snn: SNN | None = None
+        self._akida: Runtime | None = None
 
     def convert(self) -> SNN:
         """θs = convert(Q(θf)), or the normalized fp32 net on D's states (DRL2SNN, FPNN-CVI)."""
@@ -225,8 +236,12 @@ class GradientLearner:
 
     def policy(self, version: int) -> PolicyArtifact:
         self._snn = self.convert()
-        runtime = (self._snn if self.method.sampler == "snn"
-                   else fpnn_runtime(_cpu_copy(self.qnet)))
+        if self.cfg.runtime == "akida":
+            runtime = self.akida()
+        elif self.method.sampler == "snn":
+            runtime = self._snn
+        else:
+            runtime = fpnn_runtime(_cpu_copy(self.qnet))
         return PolicyArtifact(version=version, runtime=runtime, beta=self.cfg.beta,
                               seed=derive_seed(self.cfg.seed, version, STREAM_EPISODES))
 
@@ -235,8 +250,19 @@ class GradientLearner:
             self._snn = self.convert()
         return self._snn
 
+    def akida(self) -> Runtime:
+        """θq as an Akida model (``--runtime akida``; :mod:`rivc.learn.akida`)."""
+        if self._akida is None:
+            from rivc.learn.akida import to_policy
+
+            self._akida = to_policy(_cpu_copy(self.qnet), tuple(self.spaces.obs_shape))
+        return self._akida
+
     def agreement(self, states: np.ndarray) -> float:
-        return agreement_rate(_cpu_copy(self.qnet), self.snn(), torch.as_tensor(states))
+        """Argmax agreement of θq with what collects the samples: the SNN, or with
+        ``--runtime akida`` the Akida model."""
+        other = self.akida() if self.cfg.runtime == "akida" else self.snn()
+        return agreement_rate(_cpu_copy(self.qnet), other, torch.as_tensor(states))
 
     def update(self, iteration: int) -> Update:
         """θ⁻ = θf, targets once, then C epochs (docs/method.md §5 step 3)."""
@@ -245,7 +271,7 @@ class GradientLearner:
         loss, steps = fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
                                   epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
                                   seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE))
-        self._snn = None
+        self._snn = self._akida = None
         return Update(loss=loss, steps=steps)
 
     def save_state(self, folder: Path) -> None:
@@ -256,7 +282,7 @@ class GradientLearner:
     def load_state(self, folder: Path) -> None:
         self.qnet.load_state_dict(load_file(str(folder / THETA_F)))
         _optimizer_from_safetensors(self.opt, folder / OPTIMIZER)
-        self._snn = None
+        self._snn = self._akida = None
 
 
 class RSTDPLearner:

@@ -11,7 +11,11 @@ import torch
 from torch import Tensor, nn
 
 from rivc.learn.quant import QConv2d, QLinear, check_bits, relu_q
-from rivc.runtime.inputs import prepare_input
+from rivc.runtime.inputs import (
+    DEFAULT_INPUT_LEVELS,
+    check_input_quantization,
+    prepare_input,
+)
 
 ACTIVATIONS = ("relu_q", "relu")
 """``relu_q``: ReLU^q of docs/method.md §2 (σ·clip for k = 32); ``relu``: plain max(0, x)
@@ -27,7 +31,10 @@ class QNet(nn.Module):
     The first layer reads ``prepare_input(x, scale=input_scale, constant=input_bias)``:
     observations times ``input_scale`` (1/255 for uint8 frames) and, with ``input_bias``, one
     more input fixed at 1 (a first-layer bias as an input neuron; see
-    :func:`rivc.runtime.inputs.append_constant_input`).
+    :func:`rivc.runtime.inputs.append_constant_input`). With ``input_bounds`` (flat
+    observations, a chip profile with quantized inputs) each feature is first quantized to
+    ``q/L``, ``q = clip(round(L·x/b), −L, L)`` (:func:`rivc.runtime.inputs.input_levels`), the
+    values the chip's input data carries.
     """
 
     def __init__(
@@ -39,6 +46,8 @@ class QNet(nn.Module):
         activation: str = "relu_q",
         input_scale: float = 1.0,
         input_bias: bool = False,
+        input_bounds: tuple[float, ...] | None = None,
+        input_levels: int = DEFAULT_INPUT_LEVELS,
     ) -> None:
         super().__init__()
         if not layers:
@@ -54,6 +63,14 @@ class QNet(nn.Module):
             raise ValueError(f"input_scale must be > 0, got {input_scale!r}")
         self.input_scale = float(input_scale)
         self.input_bias = bool(input_bias)
+        check_input_quantization(input_bounds, input_levels)
+        self.input_bounds = None if input_bounds is None else tuple(map(float, input_bounds))
+        self.input_levels = int(input_levels)
+
+    def prepare(self, x: Tensor) -> Tensor:
+        """What the first layer reads (:func:`rivc.runtime.inputs.prepare_input`)."""
+        return prepare_input(x, scale=self.input_scale, constant=self.input_bias,
+                             bounds=self.input_bounds, levels=self.input_levels)
 
     def act(self, z: Tensor) -> Tensor:
         """The hidden-layer activation applied to a pre-activation ``z``."""
@@ -72,7 +89,7 @@ class QNet(nn.Module):
     ) -> list[Tensor]:
         """Every layer's pre-activation ``Q(W_l)·x_{l−1}``; the last one is P."""
         zs = []
-        x = prepare_input(x, scale=self.input_scale, constant=self.input_bias)
+        x = self.prepare(x)
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             if isinstance(layer, QLinear) and x.dim() > 2:
@@ -94,6 +111,8 @@ def mlp(
     activation: str = "relu_q",
     input_scale: float = 1.0,
     input_bias: bool = False,
+    input_bounds: tuple[float, ...] | None = None,
+    layer_bits: tuple[int, ...] | None = None,
 ) -> QNet:
     """The bias-free quantized MLP ``in_dim → hidden... → n_actions``.
 
@@ -101,11 +120,22 @@ def mlp(
     layer's initialization. ``input_bias`` adds a constant input (first layer ``in_dim + 1``).
     """
     dims = [in_dim + int(bool(input_bias)), *hidden, n_actions]
-    layers = [
-        QLinear(in_features=i, out_features=o, bits=bits) for i, o in zip(dims[:-1], dims[1:])
-    ]
+    wbits = _layer_bits(layer_bits, bits, len(dims) - 1)
+    layers = [QLinear(in_features=i, out_features=o, bits=b)
+              for i, o, b in zip(dims[:-1], dims[1:], wbits)]
     return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
-                                  input_scale=input_scale, input_bias=input_bias))
+                                  input_scale=input_scale, input_bias=input_bias,
+                                  input_bounds=input_bounds))
+
+
+def _layer_bits(layer_bits: tuple[int, ...] | None, bits: int, n: int) -> tuple[int, ...]:
+    """Each layer's weight bits: ``layer_bits`` (one per layer, e.g. a chip's limits) or
+    ``bits`` everywhere."""
+    if layer_bits is None:
+        return (bits,) * n
+    if len(layer_bits) != n:
+        raise ValueError(f"layer_bits gives {len(layer_bits)} layers, the net has {n}")
+    return tuple(check_bits(b, "layer bits") for b in layer_bits)
 
 
 PAPER_CONVS: tuple[tuple[int, int, int], ...] = ((16, 7, 2), (32, 5, 2), (64, 5, 1), (64, 3, 1))
@@ -113,30 +143,38 @@ PAPER_CONVS: tuple[tuple[int, int, int], ...] = ((16, 7, 2), (32, 5, 2), (64, 5,
 then FC 256, 256."""
 
 
-def parse_convs(specs: tuple[str, ...] | list[str]) -> tuple[tuple[int, int, int], ...]:
-    """``("16x7s2", ...)`` → ``((16, 7, 2), ...)``: out channels, kernel, stride."""
+def parse_convs(specs: tuple[str, ...] | list[str]) -> tuple[tuple[int, ...], ...]:
+    """``("16x7s2", "32x3s2p1", ...)`` → ``((16, 7, 2, 0), (32, 3, 2, 1), ...)``: out
+    channels, kernel, stride and zero padding (``pN``, default 0)."""
     import re
 
     out = []
     for spec in specs:
-        m = re.fullmatch(r"(\d+)x(\d+)s(\d+)", str(spec).strip())
-        if not m or min(int(g) for g in m.groups()) < 1:
-            raise ValueError(f"convolution {spec!r} is not OUTxKERNELsSTRIDE with positive "
-                             "integers, e.g. 16x7s2")
-        out.append(tuple(int(g) for g in m.groups()))
+        m = re.fullmatch(r"(\d+)x(\d+)s(\d+)(?:p(\d+))?", str(spec).strip())
+        if not m or min(int(g) for g in m.groups()[:3]) < 1:
+            raise ValueError(f"convolution {spec!r} is not OUTxKERNELsSTRIDE[pPADDING] with "
+                             "positive integers, e.g. 16x7s2 or 32x3s2p1")
+        out.append(tuple(int(g or 0) for g in m.groups()))
     if not out:
         raise ValueError("convs needs at least one convolution, e.g. 16x7s2")
     return tuple(out)
 
 
-def conv_output_hw(hw: tuple[int, int], convs: tuple[tuple[int, int, int], ...]) -> tuple[int, int]:
-    """Spatial size after the (unpadded) convolutions ``convs``; errors if it shrinks below 1."""
+def _conv(spec: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """``(out, kernel, stride[, padding])`` with the padding filled in."""
+    out, k, s, *pad = spec
+    return out, k, s, (pad[0] if pad else 0)
+
+
+def conv_output_hw(hw: tuple[int, int], convs: tuple[tuple[int, ...], ...]) -> tuple[int, int]:
+    """Spatial size after the convolutions ``convs``; errors if it shrinks below 1."""
     h, w = hw
-    for i, (_, k, s) in enumerate(convs):
-        h, w = (h - k) // s + 1, (w - k) // s + 1
+    for i, spec in enumerate(convs):
+        _, k, s, p = _conv(spec)
+        h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
         if h < 1 or w < 1:
-            raise ValueError(f"convolution {i} (kernel {k}, stride {s}) leaves no pixels of a "
-                             f"{hw[0]}x{hw[1]} input")
+            raise ValueError(f"convolution {i} (kernel {k}, stride {s}, padding {p}) leaves no "
+                             f"pixels of a {hw[0]}x{hw[1]} input")
     return h, w
 
 
@@ -144,17 +182,18 @@ def cnn(
     obs_shape: tuple[int, int, int],
     n_actions: int,
     *,
-    convs: tuple[tuple[int, int, int], ...] = PAPER_CONVS,
+    convs: tuple[tuple[int, ...], ...] = PAPER_CONVS,
     hidden: tuple[int, ...] = (256, 256),
     bits: int,
     sigma: float = 1.0,
     activation: str = "relu_q",
     input_scale: float = 1.0,
     input_bias: bool = False,
+    layer_bits: tuple[int, ...] | None = None,
 ) -> QNet:
     """The bias-free quantized CNN for image observations ``[C, H, W]``.
 
-    ``convs`` are ``(out_channels, kernel, stride)``, unpadded, ReLU^q after each; then the fully
+    ``convs`` are ``(out_channels, kernel, stride[, padding])``, ReLU^q after each; then the fully
     connected ``hidden`` layers and the linear output. The paper's visual-servo network
     (docs/method.md §6) is the default: Conv(3,16,7,2) → Conv(16,32,5,2) → Conv(32,64,5,1) →
     Conv(64,64,3,1) → FC 256 → FC 256 → FC A; on 84×84 that is 39², 18², 14², 12² pixels.
@@ -164,15 +203,17 @@ def cnn(
     if not convs:
         raise ValueError("the CNN needs at least one convolution")
     c = obs_shape[0] + int(bool(input_bias))
+    wbits = _layer_bits(layer_bits, bits, len(convs) + len(hidden) + 1)
     layers: list[QLinear | QConv2d] = []
-    for out, k, s in convs:
+    for spec, b in zip(convs, wbits):
+        out, k, s, p = _conv(spec)
         layers.append(QConv2d(in_channels=c, out_channels=out, kernel_size=k, stride=s,
-                              bits=bits))
+                              padding=p, bits=b))
         c = out
     h, w = conv_output_hw(tuple(obs_shape[1:]), convs)
     dims = [c * h * w, *hidden, n_actions]
-    layers += [QLinear(in_features=i, out_features=o, bits=bits)
-               for i, o in zip(dims[:-1], dims[1:])]
+    layers += [QLinear(in_features=i, out_features=o, bits=b)
+               for i, o, b in zip(dims[:-1], dims[1:], wbits[len(convs):])]
     return equal_output_rows(QNet(layers, bits=bits, sigma=sigma, activation=activation,
                                   input_scale=input_scale, input_bias=input_bias))
 

@@ -6,6 +6,7 @@ A run directory holds::
     metrics.jsonl               one JSON object per completed iteration
     learning_curve.png          SNN reward (mean ± std) and agreement rate per iteration
     snn_policy.safetensors      the latest SNN policy θs = convert(Q(θf)) (rivc-snn format)
+    akida_policy.safetensors    with --runtime akida: the latest Akida model of θq (rivc-akida)
     checkpoints/iter_NNNN/      θf, Adam state, replay D and state.json after iteration NNNN
 
 Every file is written atomically; a checkpoint folder is built under a temporary name and
@@ -33,6 +34,7 @@ from rivc.runtime.collector import LocalCollector
 
 CONFIG, METRICS, CURVE, POLICY, CKPTS = (
     "config.json", "metrics.jsonl", "learning_curve.png", "snn_policy.safetensors", "checkpoints")
+AKIDA_POLICY = "akida_policy.safetensors"
 KEEP_CHECKPOINTS = 2
 
 
@@ -278,6 +280,8 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             with open(run_dir / METRICS, "a") as f:
                 f.write(json.dumps(row) + "\n")
             learner.snn().save(run_dir / POLICY)
+            if cfg.runtime == "akida":
+                learner.akida().save(run_dir / AKIDA_POLICY)
             save_checkpoint(run_dir, learner, i)
             plot_learning_curve(rows, run_dir / CURVE, title=f"{cfg.env} — {cfg.method}")
             progress(format_row(row, cfg.iterations))

@@ -42,6 +42,7 @@ import zmq
 import zmq.auth
 
 from rivc import protocol as P
+from rivc.protocol import clean
 from rivc.runtime.collector import PolicyArtifact, TaskSpaces
 from rivc.seeding import episode_seeds
 from rivc.transitions import Rollout, Transitions
@@ -52,12 +53,6 @@ STALE_VERSIONS = 3
 """With ``keep_stale``, samples of this many older versions can still be stored."""
 
 
-def clean(text: str, limit: int = 300) -> str:
-    """``text`` safe for a log line: control characters escaped, at most ``limit`` chars."""
-    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
-    return out if len(out) <= limit else out[: limit - 3] + "..."
-
-
 @dataclass
 class _Session:
     identity: bytes
@@ -66,6 +61,8 @@ class _Session:
     last_seen: float
     held: set = field(default_factory=set)
     samples: int = 0
+    runtimes: tuple = ()
+    """The policy formats the edge runs (its hello's capabilities)."""
 
 
 @dataclass
@@ -285,7 +282,8 @@ class NetworkCollector:
                                                 f"the task's {spaces}")
         session = uuid.uuid4().hex[:16]
         known = any(s.edge_id == msg.edge_id for s in self.sessions.values())
-        self.sessions[session] = _Session(identity, msg.edge_id, session, time.monotonic())
+        self.sessions[session] = _Session(identity, msg.edge_id, session, time.monotonic(),
+                                          runtimes=tuple(caps.runtimes))
         while len(self.sessions) > self.max_sessions:
             _, old = self.sessions.popitem(last=False)
             self.stats["sessions_evicted"] += 1
@@ -305,6 +303,10 @@ class NetworkCollector:
         it = self.current
         if it is None or not it.pending or len(s.held) >= self.max_held:
             return P.Wait(seconds=0.05)
+        if it.runtime not in s.runtimes:
+            hint = " (start it with --runtime akida)" if it.runtime == "rivc-akida" else ""
+            raise P.ProtocolError("runtime", f"this learner sends {it.runtime} policies; edge "
+                                             f"{s.edge_id} runs {list(s.runtimes)}{hint}")
         ep = it.pending.popleft()
         it.assigned[ep] = (s.session, time.monotonic())
         it.given.setdefault(ep, set()).add(s.edge_id)

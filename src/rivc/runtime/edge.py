@@ -16,8 +16,10 @@ that has heard nothing useful for ``give_up_s`` stops.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
+import math
 import time
 import uuid
 from collections.abc import Callable
@@ -48,14 +50,45 @@ class RuntimeLimits:
     """SNN timesteps per action."""
     max_weights: int = 20_000_000
     """Weights in all layers together (the paper's CNN has 2.5 M)."""
+    max_neuron_steps: int = 2**26
+    """Timesteps × neurons of one action (:func:`neuron_steps`), what the simulation's memory
+    grows with (~24 bytes each: 2^26 ≈ 1.5 GB); the paper's CNN has 57 k neurons, cartpole's
+    MLP 512."""
     max_episodes: int = 1024
     """Episodes in one assignment."""
     max_frame_bytes: int = 256 * 2**20
     """Largest reply accepted (ZeroMQ drops larger frames before they are read)."""
+    runtime: str = "sim"
+    """``sim``: rivc's own runtimes (SNN, FPNN, R-STDP net); ``akida``: only Akida models, run
+    by the engine (on the first Akida device when one is present, else in software)."""
 
 
 class EdgeError(RuntimeError):
     """The learner sent something this edge will not run (the message says what)."""
+
+
+def neuron_steps(runtime: Runtime, obs_shape) -> int:
+    """Timesteps × the values every layer computes for one observation (an R-STDP net's
+    input neurons too), from the shapes alone, before anything runs; 0 for other runtimes."""
+    steps = getattr(runtime, "timesteps", 1)
+    if hasattr(runtime, "layers"):  # rivc-snn
+        layers = [(la.kind, la.weight.shape, la.stride, la.padding) for la in runtime.layers]
+    elif hasattr(runtime, "kinds"):  # rivc-fpnn
+        layers = list(zip(runtime.kinds, (w.shape for w in runtime.weights), runtime.strides,
+                          runtime.paddings))
+    elif hasattr(runtime, "centers"):  # rivc-rstdp: receptive fields, then the actions
+        fields = math.prod(obs_shape) * (runtime.centers if runtime.encoding == "grf" else 1)
+        return steps * (max(fields, runtime.weight.shape[1]) + runtime.weight.shape[0])
+    else:
+        return 0
+    hw, total = (list(obs_shape[1:]) if len(obs_shape) == 3 else [1, 1]), 0
+    for kind, shape, stride, padding in layers:
+        if kind == "conv":
+            hw = [max(0, (n + 2 * padding - shape[-1]) // max(1, stride) + 1) for n in hw]
+            total += shape[0] * hw[0] * hw[1]
+        else:
+            total += shape[0]
+    return steps * total
 
 
 def check_runtime(runtime: Runtime, *, obs_shape, obs_dtype: str, n_actions: int,
@@ -66,11 +99,23 @@ def check_runtime(runtime: Runtime, *, obs_shape, obs_dtype: str, n_actions: int
     if steps > limits.max_timesteps:
         raise EdgeError(f"policy has {steps} timesteps > this edge's limit "
                         f"{limits.max_timesteps} (--max-timesteps)")
+    akida = getattr(runtime, "FORMAT", None) == "rivc-akida"
+    if limits.runtime == "akida" and not akida:
+        raise EdgeError(f"this edge runs Akida models (--runtime akida); the learner sent a "
+                        f"{getattr(runtime, 'FORMAT', type(runtime).__name__)} policy (train or "
+                        "serve with --runtime akida)")
+    if limits.runtime != "akida" and akida:
+        raise EdgeError("the learner sends Akida models: start this edge with --runtime akida "
+                        "(pip install 'rivc[akida]')")
     tensors, _ = runtime.to_parts()
     size = sum(t.numel() for t in tensors.values())
     if size > limits.max_weights:
         raise EdgeError(f"policy has {size} weights > this edge's limit {limits.max_weights} "
                         "(--max-weights)")
+    work = neuron_steps(runtime, obs_shape)
+    if work > limits.max_neuron_steps:
+        raise EdgeError(f"policy needs {work} neuron-steps per action (timesteps × neurons) > "
+                        f"this edge's limit {limits.max_neuron_steps} (--max-neuron-steps)")
     obs = torch.zeros((1, *obs_shape), dtype=torch.uint8 if obs_dtype == "uint8"
                       else torch.float32)
     try:
@@ -135,24 +180,34 @@ class Edge:
         try:
             reply = P.decode(self.sock.recv(), max_bytes=self.limits.max_frame_bytes)
         except P.ProtocolError as e:
-            self.log(f"{self.edge_id}: malformed reply from the learner ({e}); reconnecting")
+            self.log(f"{self.edge_id}: malformed reply from the learner ({P.clean(e)}); "
+                     "reconnecting")
+            self._pause()
             return None
         if isinstance(reply, P.Error):
-            self.log(f"learner refused {type(msg).__name__.lower()}: {reply.message[:200]}")
+            self.log(f"learner refused {type(msg).__name__.lower()}: "
+                     f"{P.clean(reply.message, 200)}")
         return reply
 
     def _hello(self) -> bool:
         caps = P.Capabilities(env=self.env_id, horizon=self.horizon,
                               obs_shape=list(self.spaces.obs_shape),
                               obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
-                              runtimes=sorted(FORMATS))
+                              runtimes=self.formats())
         reply = self._request(P.Hello(edge_id=self.edge_id, capabilities=caps))
         if isinstance(reply, P.Error):
-            raise EdgeError(f"learner refused this edge: {reply.message[:300]}")
+            raise EdgeError(f"learner refused this edge: {P.clean(reply.message)}")
         if isinstance(reply, P.Welcome):
             self.session = reply.session
             return True
         return False
+
+    def formats(self) -> list[str]:
+        """The policy formats this edge runs: Akida models only with ``--runtime akida``, rivc's
+        own runtimes otherwise."""
+        if self.limits.runtime == "akida":
+            return ["rivc-akida"]
+        return sorted(f for f in FORMATS if f != "rivc-akida")
 
     def _connect(self, give_up_at: float) -> None:
         while time.monotonic() < give_up_at:
@@ -179,7 +234,9 @@ class Edge:
             try:
                 runtime = load_artifact(reply.artifact)
             except ArtifactError as e:
-                raise EdgeError(f"policy v{version}: {e}") from None
+                raise EdgeError(f"policy v{version}: {P.clean(e)}") from None
+            if self.limits.runtime == "akida" and hasattr(runtime, "device"):
+                runtime = dataclasses.replace(runtime, device="auto")  # a board, if present
             check_runtime(runtime, obs_shape=self.spaces.obs_shape,
                           obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
                           limits=self.limits)
@@ -195,7 +252,14 @@ class Edge:
                             f"{self.limits.max_episodes} episodes)")
 
     def _episodes(self, assign: P.Assign, runtime: Runtime) -> P.Samples:
-        act = SoftmaxPolicy(runtime, beta=assign.beta, episode_seeds=assign.action_seeds)
+        def values(obs: torch.Tensor) -> torch.Tensor:
+            p = runtime(obs)
+            if not torch.isfinite(p).all():  # softmax and sampling would fail deep in torch
+                raise EdgeError(f"policy v{assign.version} gives non-finite action values "
+                                "(NaN or inf) for an observation; not running it")
+            return p
+
+        act = SoftmaxPolicy(values, beta=assign.beta, episode_seeds=assign.action_seeds)
         ro = run_episodes([self.env], act, seeds=assign.episode_seeds,
                           policy_version=assign.version)
         t = ro.transitions
@@ -216,28 +280,48 @@ class Edge:
                 raise TimeoutError(f"nothing useful from {self.connect} for {reconnect_s:.0f} s")
             msg = unacked or P.Ready(edge_id=self.edge_id, session=self.session)
             reply = self._request(msg)
-            if reply is None or (isinstance(reply, P.Error)
-                                 and reply.code in ("not_registered", "bad_session")):
+            if self._lost(reply):
                 self._connect(time.monotonic() + reconnect_s)  # lost, or the learner restarted
                 if unacked is not None:
                     unacked = _with_session(unacked, self.session)
                 continue
-            if unacked is not None:
-                if isinstance(reply, P.Ack) and reply.seq == unacked.seq:
-                    self.episodes_done += len(unacked.episode_ids)
-                    last_useful = time.monotonic()
-                unacked = None
-                continue
-            if isinstance(reply, P.Wait):
+            unacked, useful = self._step(reply, unacked)
+            if useful:
                 last_useful = time.monotonic()
-                time.sleep(reply.seconds)
-            elif isinstance(reply, P.Assign):
-                self._check_assign(reply)
-                runtime = self._policy(reply)
-                if runtime is not None:
-                    last_useful = time.monotonic()
-                    unacked = self._episodes(reply, runtime)
         return self.episodes_done
+
+    @staticmethod
+    def _lost(reply: P.AnyMessage | None) -> bool:
+        """No reply, or the learner no longer knows this session (reconnect); an edge that can
+        never run the learner's policies stops (``EdgeError``)."""
+        if isinstance(reply, P.Error) and reply.code == "runtime":
+            raise EdgeError(f"learner refused this edge: {P.clean(reply.message)}")
+        return reply is None or (isinstance(reply, P.Error)
+                                 and reply.code in ("not_registered", "bad_session"))
+
+    def _step(self, reply: P.AnyMessage, unacked: P.Samples | None):
+        """Act on one reply: (the samples now waiting for their ack, whether it was useful)."""
+        if unacked is not None:
+            if isinstance(reply, P.Ack) and reply.seq == unacked.seq:
+                self.episodes_done += len(unacked.episode_ids)
+                return None, True
+            return None, False
+        if isinstance(reply, P.Wait):
+            time.sleep(reply.seconds)
+            return None, True
+        if isinstance(reply, P.Assign):
+            self._check_assign(reply)
+            runtime = self._policy(reply)
+            if runtime is not None:
+                return self._episodes(reply, runtime), True
+            return None, False
+        self._pause()  # an error or a reply that makes no sense here: do not spin on it
+        return None, False
+
+    def _pause(self) -> None:
+        """A short wait before trying again after a useless reply (a tenth of the time-out, at
+        most 1 s), so that a broken or hostile learner cannot make the edge spin."""
+        time.sleep(min(1.0, self.timeout_ms / 10_000))
 
     def close(self) -> None:
         if self.sock is not None:

@@ -1,22 +1,63 @@
-"""What the first layer reads: the observation, scaled, with an optional constant input.
+"""What the first layer reads: the observation, scaled, optionally quantized, with an optional
+constant input.
 
-The QNN (learner), its SNN and the FPNN runtime (edge) all call :func:`prepare_input`, so they
-see the same float32 values.
+The QNN (learner), its SNN, the FPNN runtime and the Akida encoder (edge) all call
+:func:`prepare_input`, so they see the same float32 values.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
+DEFAULT_INPUT_LEVELS = 15
+"""Signed input levels ``±L`` of a quantized observation: ``L = 15`` fits the magnitude of
+each sign in Akida's 4-bit input data (docs/deploy.md)."""
 
-def prepare_input(x: Tensor, *, scale: float = 1.0, constant: bool = False) -> Tensor:
-    """``x·scale`` (e.g. 1/255 for uint8 camera frames), then, with ``constant``, one more input
-    fixed at 1 (:func:`append_constant_input`)."""
+
+def prepare_input(
+    x: Tensor,
+    *,
+    scale: float = 1.0,
+    constant: bool = False,
+    bounds: tuple[float, ...] | None = None,
+    levels: int = DEFAULT_INPUT_LEVELS,
+) -> Tensor:
+    """``x·scale`` (e.g. 1/255 for uint8 camera frames); with ``bounds``, quantized to
+    ``q/L`` (:func:`input_levels`); then, with ``constant``, one more input fixed at 1
+    (:func:`append_constant_input`)."""
     x = x.to(torch.float32)
     if scale != 1.0:
         x = x * scale
+    if bounds is not None:
+        x = input_levels(x, bounds, levels) / levels
     return append_constant_input(x) if constant else x
+
+
+def input_levels(x: Tensor, bounds: tuple[float, ...], levels: int) -> Tensor:
+    """The signed integer level ``q = clip(round(L·x/b), −L, L)`` of each feature of ``x[N, D]``
+    for per-feature bounds ``b`` (float32 arithmetic, torch's round half to even)."""
+    if x.dim() != 2 or x.shape[1] != len(bounds):
+        raise ValueError(f"input bounds give {len(bounds)} features, observations have shape "
+                         f"{tuple(x.shape[1:])}")
+    b = torch.tensor(bounds, dtype=torch.float32)
+    return torch.round(x.to(torch.float32) * levels / b).clamp_(-levels, levels)
+
+
+def check_input_quantization(bounds, levels) -> None:
+    """Raise a ``ValueError`` unless ``bounds`` is a non-empty tuple of finite numbers > 0 and
+    ``levels`` an integer in 1..127."""
+    if bounds is None:
+        return
+    if not isinstance(bounds, tuple) or not bounds or not all(
+            isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b)
+            and b > 0 for b in bounds):
+        raise ValueError(f"input bounds must be finite numbers > 0, one per feature, got "
+                         f"{bounds!r}")
+    if isinstance(levels, bool) or not isinstance(levels, int) or not 1 <= levels <= 127:
+        raise ValueError(f"input levels must be an integer in 1..127, got {levels!r}")
 
 
 def append_constant_input(x: Tensor) -> Tensor:

@@ -156,7 +156,8 @@ def simulate(snn: SNN, obs: Tensor) -> SimResult:
 
 def _simulate(snn: SNN, obs: Tensor) -> SimResult:
     rule = get_neuron(snn.neuron)
-    x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias)
+    x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias,
+                      bounds=snn.input_bounds, levels=snn.input_levels)
     T = snn.timesteps
     first = snn.layers[0]
     c = _apply(first, x, first.weight / first.grid)

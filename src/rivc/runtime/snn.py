@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from rivc.runtime.formats import Artifact, grid_tensor
+from rivc.runtime.inputs import DEFAULT_INPUT_LEVELS, check_input_quantization
 from rivc.runtime.neuron import IFNeuron, get_neuron
 from rivc.runtime.simulate import simulate
 
@@ -90,6 +91,14 @@ class SNNLayer:
         return int(self.weight.shape[0])
 
 
+def _bounds(v) -> tuple | None:
+    if v is None:
+        return None
+    if not isinstance(v, list):
+        raise ValueError(f"input_bounds must be a list of numbers, got {v!r}")
+    return tuple(v)
+
+
 def check_chain(layers: tuple[SNNLayer, ...]) -> None:
     """Raise a ``ValueError`` when consecutive layers' sizes do not fit together: a conv's input
     channels must be the previous conv's outputs, a linear layer's inputs the previous linear
@@ -122,6 +131,11 @@ class SNN(Artifact):
     """The observation is multiplied by this before layer 1 (1/255 for uint8 frames)."""
     input_bias: bool = False
     """Layer 1 reads one more input fixed at 1 (a first-layer bias as an input neuron)."""
+    input_bounds: tuple[float, ...] | None = None
+    """Per-feature bounds ``b`` of a quantized flat observation (``q/L`` with
+    ``q = clip(round(L·x/b), −L, L)``), as the chip's input data; ``None``: not quantized."""
+    input_levels: int = DEFAULT_INPUT_LEVELS
+    """``L`` of the input quantization."""
     meta: dict = field(default_factory=dict, compare=False)
     """Free-form JSON-able facts (bits of the QNN, observation shape, ...)."""
 
@@ -130,6 +144,9 @@ class SNN(Artifact):
         if not isinstance(self.layers, tuple) or len(self.layers) < 2:
             raise ValueError("an SNN needs at least one hidden layer and an output layer")
         check_chain(self.layers)
+        if self.input_bounds is not None:
+            object.__setattr__(self, "input_bounds", tuple(self.input_bounds))
+        check_input_quantization(self.input_bounds, self.input_levels)
         _int(self.timesteps, "timesteps", 1)
         for name in ("sigma", "input_scale"):
             v = getattr(self, name)
@@ -171,6 +188,8 @@ class SNN(Artifact):
             "sigma": self.sigma, "neuron": self.neuron, "timesteps": self.timesteps,
             "profile": self.profile, "input_scale": self.input_scale,
             "input_bias": self.input_bias, "meta": self.meta,
+            "input_bounds": None if self.input_bounds is None else list(self.input_bounds),
+            "input_levels": self.input_levels,
         }
         return tensors, spec
 
@@ -190,4 +209,6 @@ class SNN(Artifact):
                    timesteps=spec["timesteps"], profile=str(spec["profile"]),
                    input_scale=spec.get("input_scale", 1.0),
                    input_bias=bool(spec.get("input_bias", False)),
+                   input_bounds=_bounds(spec.get("input_bounds")),
+                   input_levels=spec.get("input_levels", DEFAULT_INPUT_LEVELS),
                    meta=meta if isinstance(meta, dict) else {})

@@ -1,0 +1,149 @@
+"""An Akida model as a policy artifact (format ``rivc-akida``, docs/deploy.md).
+
+The artifact carries the engine's own model file (``.fbz`` bytes, built by
+:mod:`rivc.deploy.akida`) with what the edge needs around it:
+
+- the **input encoding**: ``frames`` — a uint8 camera frame ``[C, H, W]`` goes to the chip as it
+  is, in Akida's ``[H, W, C]`` layout; ``levels`` — a flat observation is scaled, quantized to
+  the signed levels ``q = clip(round(L·x/b), −L, L)`` (:func:`rivc.runtime.inputs.input_levels`)
+  and sent as 4-bit input data ``[max(q, 0), max(−q, 0)]`` (2·D features);
+- the **decoding**: the last layer has no activation and returns its integer sums ``S_L``;
+  ``P = decode_scale · S_L`` in the QNN's units (``σ / (n_L · n_a)``).
+
+Running it needs the ``akida`` package (the ``akida`` extra). Without a board the engine runs
+in software on the CPU; ``device="auto"`` maps the model onto the first device
+``akida.devices()`` lists, when there is one.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rivc.extras import require
+from rivc.runtime.formats import Artifact
+from rivc.runtime.inputs import DEFAULT_INPUT_LEVELS, check_input_quantization, input_levels
+
+ENCODINGS = ("frames", "levels")
+
+
+def load_akida_model(fbz: bytes):
+    """``akida.Model`` from ``.fbz`` bytes (the engine reads models from a path only)."""
+    akida = require("akida", "akida", purpose="running an Akida model")
+    fd, path = tempfile.mkstemp(suffix=".fbz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(fbz)
+        return akida.Model(path)
+    finally:
+        os.unlink(path)
+
+
+@dataclass(frozen=True)
+class AkidaPolicy(Artifact):
+    """``policy(obs[N, ...]) -> P[N, A]`` computed by the Akida engine."""
+
+    FORMAT = "rivc-akida"
+    SPEC_KEY = "akida"
+
+    fbz: bytes
+    encoding: str
+    obs_shape: tuple[int, ...]
+    n_actions: int
+    decode_scale: float
+    input_scale: float = 1.0
+    input_bounds: tuple[float, ...] | None = None
+    input_levels: int = DEFAULT_INPUT_LEVELS
+    device: str = "software"
+    """``software`` (the engine on the CPU) or ``auto`` (the first Akida device, if any)."""
+    meta: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.fbz, bytes) or not self.fbz:
+            raise ValueError("an Akida policy needs the model's .fbz bytes")
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {ENCODINGS}, got {self.encoding!r}")
+        object.__setattr__(self, "obs_shape", tuple(int(d) for d in self.obs_shape))
+        if self.encoding == "levels":
+            if self.input_bounds is None:
+                raise ValueError("the levels encoding needs input_bounds")
+            object.__setattr__(self, "input_bounds", tuple(self.input_bounds))
+            check_input_quantization(self.input_bounds, self.input_levels)
+            if self.input_levels > 15:
+                raise ValueError(f"Akida's 4-bit input data holds levels up to 15, got "
+                                 f"{self.input_levels}")
+        if self.device not in ("software", "auto"):
+            raise ValueError(f"device must be software or auto, got {self.device!r}")
+        for name in ("decode_scale", "input_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+    @property
+    def timesteps(self) -> int:
+        return 1
+
+    @cached_property
+    def model(self):
+        """The engine's model, loaded once (mapped onto a device with ``device="auto"``)."""
+        model = load_akida_model(self.fbz)
+        if self.device == "auto":
+            akida = require("akida", "akida")
+            devices = akida.devices()
+            if devices:
+                model.map(devices[0])
+        return model
+
+    def encode(self, obs: Tensor) -> np.ndarray:
+        """The engine's uint8 input for a batch of observations."""
+        obs = torch.as_tensor(obs)
+        if tuple(obs.shape[1:]) != self.obs_shape:
+            raise ValueError(f"observations of shape {list(obs.shape[1:])}, the Akida model "
+                             f"takes {list(self.obs_shape)}")
+        if self.encoding == "frames":
+            return np.ascontiguousarray(obs.to(torch.uint8).permute(0, 2, 3, 1).numpy())
+        x = obs.to(torch.float32)
+        if self.input_scale != 1.0:
+            x = x * self.input_scale
+        q = input_levels(x, self.input_bounds, self.input_levels)
+        split = torch.cat([q.clamp(min=0), (-q).clamp(min=0)], dim=1)
+        return split.to(torch.uint8).numpy().reshape(len(q), 1, 1, -1)
+
+    def sums(self, obs: Tensor) -> Tensor:
+        """The last layer's integer sums ``S_L`` ``[N, A]`` (int64)."""
+        out = self.model.forward(self.encode(obs))
+        return torch.from_numpy(np.asarray(out, dtype=np.int64).reshape(len(out), -1))
+
+    def __call__(self, obs: Tensor) -> Tensor:
+        s = self.sums(obs)
+        return (s.to(torch.float64) * self.decode_scale).to(torch.float32)
+
+    def to_parts(self) -> tuple[dict[str, Tensor], dict]:
+        data = torch.frombuffer(bytearray(self.fbz), dtype=torch.uint8)
+        spec = {"encoding": self.encoding, "obs_shape": list(self.obs_shape),
+                "n_actions": self.n_actions, "decode_scale": self.decode_scale,
+                "input_scale": self.input_scale,
+                "input_bounds": None if self.input_bounds is None else list(self.input_bounds),
+                "input_levels": self.input_levels, "device": self.device, "meta": self.meta}
+        return {"fbz": data}, spec
+
+    @classmethod
+    def from_parts(cls, tensors: dict[str, Tensor], spec: dict) -> AkidaPolicy:
+        data = tensors["fbz"]
+        if data.dtype != torch.uint8 or data.dim() != 1:
+            raise ValueError("the fbz tensor must be 1-d uint8 bytes")
+        bounds = spec.get("input_bounds")
+        meta = spec.get("meta", {})
+        return cls(fbz=data.numpy().tobytes(), encoding=spec["encoding"],
+                   obs_shape=tuple(spec["obs_shape"]), n_actions=int(spec["n_actions"]),
+                   decode_scale=spec["decode_scale"], input_scale=spec["input_scale"],
+                   input_bounds=None if bounds is None else tuple(bounds),
+                   input_levels=spec.get("input_levels", DEFAULT_INPUT_LEVELS),
+                   device=spec.get("device", "software"),
+                   meta=meta if isinstance(meta, dict) else {})

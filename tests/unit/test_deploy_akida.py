@@ -1,0 +1,121 @@
+"""The Akida model of θq (rivc.deploy.akida): the engine's output equals the QNN's levels."""
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("akida")
+
+from rivc.learn.akida import (  # noqa: E402
+    AkidaError,
+    check_fit,
+    engine_levels_match,
+    engine_outputs,
+    plan,
+    qnn_levels,
+    to_policy,
+)
+from rivc.learn.chips import get_profile  # noqa: E402
+from rivc.learn.convert import qnn_argmax  # noqa: E402
+from rivc.learn.nets import cnn, mlp  # noqa: E402
+from rivc.runtime import AkidaPolicy, load_artifact  # noqa: E402
+
+CHIP = get_profile("akd1000")
+
+
+def _random(net):
+    """Random weights everywhere (not the equal output rows of a fresh net)."""
+    for layer in net.layers:
+        torch.nn.init.normal_(layer.weight)
+    return net
+
+
+def chip_mlp(seed, hidden=(64, 64)):
+    torch.manual_seed(seed)
+    kinds = ("linear",) * (len(hidden) + 1)
+    return _random(mlp(4, hidden, 2, bits=4, layer_bits=CHIP.layer_bits(4, kinds),
+                       input_bounds=(1.0, 2.0, 0.5, 1.0)))
+
+
+def chip_cnn(seed, hw=(84, 84)):
+    torch.manual_seed(seed)
+    convs = ((8, 3, 2, 0), (16, 3, 2, 1), (16, 3, 1, 1))
+    kinds = ("conv",) * 3 + ("linear",) * 2
+    return _random(cnn((3, *hw), 7, convs=convs, hidden=(32,), bits=4, input_scale=1 / 255,
+                       layer_bits=CHIP.layer_bits(4, kinds)))
+
+
+def assert_layers_equal(net, policy, obs):
+    levels = qnn_levels(net, obs)
+    for i, want in enumerate(levels[:-1]):
+        got = engine_outputs(policy, obs, upto=i + (policy.encoding == "levels"))
+        want = want.permute(0, 2, 3, 1) if want.dim() == 4 else want
+        assert np.array_equal(got.reshape(want.shape), want.numpy()), f"layer {i}"
+    assert torch.equal(policy.sums(obs), levels[-1])
+    assert torch.equal(policy(obs).argmax(-1), qnn_argmax(net, obs))
+    torch.testing.assert_close(policy(obs), net(obs), rtol=0, atol=1e-5)
+
+
+def test_the_engine_computes_the_activation_this_module_relies_on():
+    assert engine_levels_match(seed=3) == 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mlp_on_akida_equals_the_qnn_layer_by_layer(seed):
+    net = chip_mlp(seed)
+    policy = to_policy(net, (4,))
+    obs = torch.randn(2000, 4) * torch.tensor([1.0, 2.0, 0.5, 1.0])
+    assert_layers_equal(net, policy, obs)
+    assert check_fit(policy)[0]
+
+
+@pytest.mark.parametrize("hw", [(84, 84), (47, 39)])
+def test_cnn_on_akida_equals_the_qnn_layer_by_layer(hw):
+    net = chip_cnn(0, hw)
+    policy = to_policy(net, (3, *hw))
+    obs = torch.randint(0, 256, (16, 3, *hw), dtype=torch.uint8)
+    assert_layers_equal(net, policy, obs)
+
+
+def test_mappable_cnn_maps_and_the_paper_cnn_does_not():
+    ok, lines = check_fit(to_policy(chip_cnn(0), (3, 84, 84)))
+    assert ok and all(line.maps for line in lines)
+    torch.manual_seed(0)
+    kinds = ("conv",) * 2 + ("linear",) * 2
+    paper = _random(cnn((3, 84, 84), 7, convs=((8, 7, 2), (16, 5, 2)), hidden=(32,), bits=4,
+                        input_scale=1 / 255, layer_bits=CHIP.layer_bits(4, kinds)))
+    ok, lines = check_fit(to_policy(paper, (3, 84, 84)))
+    assert not ok
+    assert [line.maps for line in lines][:2] != [True, True]
+    assert any("Conv" in line.why for line in lines if not line.maps)
+
+
+def test_the_policy_artifact_round_trips():
+    net = chip_mlp(0, hidden=(16,))
+    policy = to_policy(net, (4,))
+    back = load_artifact(policy.to_bytes())
+    assert isinstance(back, AkidaPolicy) and back.content_hash() == policy.content_hash()
+    obs = torch.randn(50, 4)
+    assert torch.equal(back(obs), policy(obs))
+    with pytest.raises(ValueError, match="shape"):
+        back(torch.zeros(2, 5))
+
+
+def test_nets_that_have_no_exact_akida_model_are_refused():
+    torch.manual_seed(0)
+    with pytest.raises(AkidaError, match="4-bit weights"):
+        plan(mlp(4, (8,), 2, bits=4, input_bounds=(1.0,) * 4), (4,))  # n = 15 > 7
+    with pytest.raises(AkidaError, match="quantize its input"):
+        plan(mlp(4, (8,), 2, bits=4, layer_bits=(3, 3)), (4,))
+    with pytest.raises(AkidaError, match="sigma = 1"):
+        plan(mlp(4, (8, 8), 2, bits=4, sigma=2.0, layer_bits=(3, 3, 3),
+                 input_bounds=(1.0,) * 4),
+             (4,))
+    with pytest.raises(AkidaError, match="activations"):
+        plan(mlp(4, (8,), 2, bits=3, input_bounds=(1.0,) * 4), (4,))
+    even = cnn((3, 84, 84), 2, convs=((4, 3, 2, 1),), hidden=(), bits=4, input_scale=1 / 255,
+               layer_bits=(3, 3))
+    with pytest.raises(AkidaError, match="padding 1"):
+        plan(even, (3, 84, 84))
+    with pytest.raises(TypeError, match="QNet"):
+        plan("net", (4,))
