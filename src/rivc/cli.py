@@ -323,6 +323,18 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _build_experiment(p: argparse.ArgumentParser) -> None:
+    from rivc.experiments.cli import add_arguments
+
+    add_arguments(p)
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from rivc.experiments.cli import run
+
+    return run(args)
+
+
 def _build_robot(sub) -> None:
     from rivc.envs.robot.bench import add_robot_parser
 
@@ -353,6 +365,11 @@ COMMANDS: dict[str, tuple[str, str, Callable, Callable]] = {
                 "The paper's method comparison: runs each (method, seed) into "
                 "OUT/<method>__<seed>, reusing or resuming runs already there, then writes "
                 "summary.md, summary.json and comparison.png.", _build_compare, _cmd_compare),
+    "experiment": ("the paper's experiments: grids of runs over seeds, statistics, a report",
+                   "methods (Fig. 8), bits (Fig. 9), agreement (Fig. 10), robot (Fig. 11-12), "
+                   "all; report: report.md with every claim of the paper, our number with its "
+                   "95% interval and a verdict, and the figures (docs/reproduction.md).",
+                   _build_experiment, _cmd_experiment),
     "deploy": ("take a run to a neurochip: fit check, Akida / NIR / ONNX export, hardware report",
                "check: does θq map onto the chip, layer by layer; akida: the Akida model "
                "(.fbz); nir: θs as a NIR graph; onnx: the FPNN/QNN for a CPU; report: latency, "

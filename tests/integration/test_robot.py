@@ -171,7 +171,10 @@ def test_torque_goes_off_after_a_transaction_cut_short(config, emu):
 
 
 def test_ctrl_c_in_a_real_process_turns_the_torque_off(config, emu):
-    script = ("import sys, time\n"
+    # a shell that starts jobs in the background hands them SIGINT ignored; Ctrl-C at a
+    # terminal is what this test is about, so the child restores Python's own handler
+    script = ("import signal, sys, time\n"
+              "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
               "from rivc.envs.robot.env import PanTiltRobotEnv\n"
               "env = PanTiltRobotEnv(config=sys.argv[1])\n"
               "env.reset(seed=0)\n"

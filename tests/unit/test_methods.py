@@ -21,35 +21,38 @@ def learner(method, **kw):
 
 
 def test_every_method_has_a_name_and_is_selectable():
-    assert set(METHODS) == {"rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "fpnn-cvi",
-                            "r-stdp"}
+    assert set(METHODS) == {"rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "drl2snn-nobias",
+                            "fpnn-cvi", "r-stdp"}
     with pytest.raises(ValueError, match="unknown method 'sarsa'"):
         get_method("sarsa")
 
 
 @pytest.mark.parametrize("method,bits,activation", [
     ("rivc", 4, "relu_q"), ("rivc-no-gio", 4, "relu_q"), ("rivc-no-quant", FLOAT_BITS, "relu_q"),
-    ("drl2snn", FLOAT_BITS, "relu"), ("fpnn-cvi", FLOAT_BITS, "relu")])
+    ("drl2snn", FLOAT_BITS, "relu"), ("drl2snn-nobias", FLOAT_BITS, "relu"),
+    ("fpnn-cvi", FLOAT_BITS, "relu")])
 def test_what_is_trained(method, bits, activation):
     net = learner(method).qnet
     assert net.bits == bits and net.activation == activation
     x = torch.randn(8, 4)
     w = [p.detach() for p in net.parameters()]
     if bits == FLOAT_BITS:  # not quantized: the forward pass is the plain fp32 math
-        x1 = torch.cat([x, torch.ones(8, 1)], 1) if method == "fpnn-cvi" else x  # bias input
+        biased = method in ("fpnn-cvi", "drl2snn")
+        x1 = torch.cat([x, torch.ones(8, 1)], 1) if biased else x  # the bias input
         h = torch.relu(x1 @ w[0].T) if activation == "relu" else (x @ w[0].T).clamp(0, 1)
         h = torch.relu(h @ w[1].T) if activation == "relu" else (h @ w[1].T).clamp(0, 1)
         torch.testing.assert_close(net(x), h @ w[2].T, rtol=0, atol=1e-6)
     else:
         assert not torch.allclose(net(x), torch.relu(torch.relu(x @ w[0].T) @ w[1].T) @ w[2].T)
-    assert w[0].shape[1] == (5 if method == "fpnn-cvi" else 4)  # only FPNN-CVI has a bias
+    # FPNN-CVI and DRL2SNN (ordinary networks) have a first-layer bias; the rest are bias-free
+    assert w[0].shape[1] == (5 if method in ("fpnn-cvi", "drl2snn") else 4)
 
 
 def test_fpnn_cvi_bias_breaks_homogeneity_and_reaches_runtime_and_snn():
     """A bias-free ReLU net is positively homogeneous, P(c·s) = c·P(s) (so P(0) = 0); the
     constant input of FPNN-CVI breaks that, and the FPNN runtime and the normalized SNN read
     the same constant input (the runtime is the net's math exactly)."""
-    plain = learner("drl2snn").qnet
+    plain = learner("drl2snn-nobias").qnet
     biased = learner("fpnn-cvi").qnet
     with torch.no_grad():
         for w in (plain.layers[-1].weight, biased.layers[-1].weight):
@@ -75,7 +78,8 @@ def one_transition(terminated=False):
         policy_version=np.array([0]))
 
 
-@pytest.mark.parametrize("method", ["rivc", "rivc-no-gio", "drl2snn", "fpnn-cvi"])
+@pytest.mark.parametrize("method", ["rivc", "rivc-no-gio", "drl2snn", "drl2snn-nobias",
+                                    "fpnn-cvi"])
 def test_which_target(method):
     lr = learner(method, alpha=0.9, beta=2.0, gamma=0.8)
     lr.buffer.add(one_transition())
@@ -85,7 +89,7 @@ def test_which_target(method):
         pn = lr.qnet(data["next_obs"])[0].double()
         p = lr.qnet(data["obs"])[0].double()
     mm = lambda v: (torch.logsumexp(2.0 * v, 0) - np.log(2)) / 2.0  # noqa: E731
-    if method == "drl2snn":
+    if method.startswith("drl2snn"):
         expected = 1 + 0.8 * pn.max()
     elif method == "rivc-no-gio":
         expected = 1 + 0.8 * mm(pn)

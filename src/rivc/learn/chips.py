@@ -42,6 +42,10 @@ class ChipProfile:
     it fewer than ``input_weight_bits`` (which then means a first convolution on frames)."""
     quantized_vector_input: bool = False
     """Flat observations reach the chip as signed integers ``±L`` (per-feature bounds)."""
+    train_on_grid: bool = True
+    """``rivc train --profile`` builds the QNN on the chip's grids (nothing re-quantized at
+    conversion); ``False``: the QNN keeps its own bits and conversion re-quantizes it (the
+    paper's bit sweep)."""
 
     def layer_bits(self, bits: int, kinds: tuple[str, ...]) -> tuple[int, ...]:
         """Weight bits of each layer (``conv`` / ``linear``) of a ``bits``-bit QNN on this chip."""
@@ -67,6 +71,15 @@ PROFILES: dict[str, ChipProfile] = {
         None,
         None,
         "no re-quantization: the SNN uses the QNN's own grid; timesteps 2^k − 1 (at most 255)",
+    ),
+    "cap8": ChipProfile(
+        "cap8",
+        8,
+        8,
+        8,
+        "a chip verified for 2- to 8-bit weights and activations only (the paper's Akida "
+        "constraint, §5): finer QNNs are re-quantized to 8 bits at conversion",
+        train_on_grid=False,
     ),
     "akd1000": ChipProfile(
         "akd1000",

@@ -262,6 +262,10 @@ PRESETS: dict[str, dict] = {
                                  convs=AKIDA_CONVS, reward_scale=1 / 42),
     # For tests: a few seconds.
     "tiny": dict(hidden=(32, 32), epochs=2, iterations=2, episodes=2, horizon=20),
+    "tiny-visual-servo": dict(env="VisualServo-v0", horizon=8, convs=("4x8s4",), hidden=(16,),
+                              epochs=1, iterations=2, episodes=2, reward_scale=1 / 42),
+    "tiny-pan-tilt": dict(env="PanTilt-v0", horizon=8, convs=("4x8s4",), hidden=(16,),
+                          epochs=1, iterations=2, episodes=2, reward_scale=1 / 42),
 }
 
 

@@ -170,7 +170,7 @@ def build_net(cfg: TrainConfig, spaces: TaskSpaces) -> QNet:
     chip = get_profile(cfg.profile)
     convs = parse_convs(cfg.convs) if len(obs_shape) == 3 else ()
     kinds = ("conv",) * len(convs) + ("linear",) * (len(cfg.hidden) + 1)
-    quantized = method.quantized and cfg.bits < FLOAT_BITS
+    quantized = method.quantized and cfg.bits < FLOAT_BITS and chip.train_on_grid
     kw = dict(bits=chip.activation(cfg.bits) if quantized else cfg.bits, sigma=cfg.sigma,
               activation=method.activation, input_scale=input_scale(spaces.obs_dtype),
               input_bias=method.input_bias,

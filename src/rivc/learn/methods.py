@@ -41,8 +41,10 @@ class Method:
     """``gradient`` (backpropagation on θf) or ``rstdp`` (the SNN's weights, no backprop)."""
     input_bias: bool = False
     """The network reads one more input fixed at 1, i.e. its first layer has a bias
-    (:func:`rivc.runtime.inputs.append_constant_input`; converts to the SNN exactly). Only FPNN-CVI,
-    the ordinary-network upper bound: a bias-free plain-ReLU net is positively homogeneous,
+    (:func:`rivc.runtime.inputs.append_constant_input`; converts to the SNN exactly). FPNN-CVI
+    (the ordinary-network upper bound) and DRL2SNN (an ordinary DQN converted to an SNN, as in
+    the paper); ``drl2snn-nobias`` keeps the bias-free variant. A bias-free plain-ReLU net is
+    positively homogeneous,
     ``P(c·s) = c·P(s)`` for c > 0, so it cannot give the upright CartPole states near s = 0
     a value of ~30 and the states at the failure bounds ~1; with ReLU^q's clip (and the
     quantized methods) the saturation breaks the homogeneity, with plain ReLU nothing does."""
@@ -58,7 +60,11 @@ METHODS: dict[str, Method] = {
         Method("rivc-no-quant", False, "relu_q", "cvi", True, "qnn", "snn",
                "RIVC without quantization: fp32 weights and σ·clip activation"),
         Method("drl2snn", False, "relu", "dqn", True, "normalize", "snn",
-               "DRL2SNN: fp32 ReLU DQN, max-activation normalized SNN every iteration"),
+               "DRL2SNN: an ordinary fp32 ReLU DQN (first-layer bias), max-activation "
+               "normalized SNN every iteration", input_bias=True),
+        Method("drl2snn-nobias", False, "relu", "dqn", True, "normalize", "snn",
+               "DRL2SNN bias-free: the same, without the first-layer bias (a positively "
+               "homogeneous net; rivc's DRL2SNN before version 0.3)"),
         Method("fpnn-cvi", False, "relu", "cvi", True, "normalize", "fpnn",
                "FPNN-CVI (upper bound): fp32 CVI with a first-layer bias, the FPNN samples",
                input_bias=True),

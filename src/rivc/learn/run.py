@@ -8,6 +8,7 @@ A run directory holds::
     snn_policy.safetensors      the latest SNN policy θs = convert(Q(θf)) (rivc-snn format)
     akida_policy.safetensors    with --runtime akida: the latest Akida model of θq (rivc-akida)
     checkpoints/iter_NNNN/      θf, Adam state, replay D and state.json after iteration NNNN
+    tb/                         the metrics as TensorBoard scalars (with the tensorboard extra)
 
 Every file is written atomically; a checkpoint folder is built under a temporary name and
 renamed into place, so an interrupted run resumes from its last complete iteration. Resume
@@ -36,6 +37,41 @@ CONFIG, METRICS, CURVE, POLICY, CKPTS = (
     "config.json", "metrics.jsonl", "learning_curve.png", "snn_policy.safetensors", "checkpoints")
 AKIDA_POLICY = "akida_policy.safetensors"
 KEEP_CHECKPOINTS = 2
+
+
+TB_SCALARS = {"reward/mean": "reward_mean", "reward/std": "reward_std",
+              "agreement/rate": "agreement", "train/loss": "loss", "train/samples": "samples",
+              "train/buffer_size": "buffer_size", "time/collect_s": "collect_s",
+              "time/update_s": "update_s", "time/convert_s": "convert_s",
+              "time/grad_steps_per_s": "grad_steps_per_s"}
+"""TensorBoard tag → metrics key; tags are grouped so that a grid of runs compares in one view
+(``tensorboard --logdir GRID``)."""
+
+
+class TensorBoard:
+    """Each iteration's metrics as TensorBoard scalars in ``RUN/tb`` when ``tensorboardX`` (the
+    ``tensorboard`` extra) is installed; nothing otherwise."""
+
+    def __init__(self, run_dir: Path) -> None:
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            self.writer = None
+            return
+        self.writer = SummaryWriter(str(Path(run_dir) / "tb"))
+
+    def write(self, row: dict) -> None:
+        if self.writer is None:
+            return
+        step = row["iteration"] + 1
+        for tag, key in TB_SCALARS.items():
+            if row.get(key) is not None:
+                self.writer.add_scalar(tag, float(row[key]), step)
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
@@ -263,6 +299,7 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     collector = collector or _collector_for(cfg)
+    board = TensorBoard(run_dir)
     try:
         learner = make_learner(cfg, spaces=collector.spaces())
         rows = read_metrics(run_dir)
@@ -279,6 +316,7 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             rows.append(row)
             with open(run_dir / METRICS, "a") as f:
                 f.write(json.dumps(row) + "\n")
+            board.write(row)
             learner.snn().save(run_dir / POLICY)
             if cfg.runtime == "akida":
                 learner.akida().save(run_dir / AKIDA_POLICY)
@@ -287,4 +325,5 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             progress(format_row(row, cfg.iterations))
     finally:
         collector.close()
+        board.close()
     return run_dir

@@ -1,0 +1,62 @@
+"""``rivc experiment``: the paper's experiments as grids of runs, and their report.
+
+::
+
+    rivc experiment methods   [--preset quick|paper] [--seeds 0 1 2 3 4] [--workers N]
+    rivc experiment bits      ...                     (Fig. 9, ideal and cap8 profiles)
+    rivc experiment agreement ...                     (Fig. 10)
+    rivc experiment robot     ...                     (Fig. 11–12, PanTilt-v0)
+    rivc experiment all       ...                     (every run of the four)
+    rivc experiment report    [--out DIR]             (report.md, figures; also after each run)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rivc.experiments.suites import EXPERIMENTS, SCALES
+
+COMMANDS = (*EXPERIMENTS, "all", "report")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("experiment", choices=COMMANDS, help="which experiment (see above)")
+    p.add_argument("--preset", choices=SCALES, default="quick",
+                   help="quick: the *-quick presets (a 2-core CPU); paper: the paper's Table 2 "
+                        "(a GPU); tiny: seconds (tests) [default: quick]")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                   help="seeds of every run [default: 0 1 2 3 4]")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes on this machine, each run single-threaded [default: the "
+                        "number of cores]")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run on the Ray cluster at ADDRESS instead (extra 'cluster'; "
+                        "'local' starts one here)")
+    p.add_argument("--tasks", nargs="+", default=None,
+                   help="only these tasks (CartPole-v1, VisualServo-v0, PanTilt-v0)")
+    p.add_argument("--methods", nargs="+", default=None, help="only these methods")
+    p.add_argument("--out", type=Path, default=Path("runs/experiments"),
+                   help="the grid's folder, shared by the experiments [default: "
+                        "runs/experiments]")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rivc.experiments.grid import run_grid
+    from rivc.experiments.report import write_report
+    from rivc.experiments.suites import experiment_specs
+
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.experiment != "report":
+        names = EXPERIMENTS if args.experiment == "all" else (args.experiment,)
+        specs = []
+        for name in names:
+            specs += experiment_specs(name, scale=args.preset, seeds=tuple(args.seeds),
+                                      tasks=tuple(args.tasks) if args.tasks else None,
+                                      methods=tuple(args.methods) if args.methods else None)
+        specs = list(dict.fromkeys(specs))
+        run_grid(specs, args.out, workers=args.workers, ray_address=args.ray, progress=log)
+    write_report(args.out, progress=log)
+    return 0

@@ -1,0 +1,391 @@
+"""Figures and the reproduction report of a grid of runs (docs/reproduction.md).
+
+``rivc experiment report DIR`` reads every run under ``DIR`` (the layout of
+:mod:`rivc.experiments.grid`), writes one figure per experiment that has runs there (PNG and
+SVG) and ``report.md``: every claim of the paper, our number with its 95% bootstrap interval,
+the number of seeds, and a verdict — reproduced, partly, or not — with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rivc.experiments import stats
+from rivc.experiments.suites import AGREEMENT_PAIRS, BIT_PROFILES, BITS, TASK_PRESETS
+from rivc.io import atomic_write_bytes, atomic_write_text
+from rivc.learn.run import CONFIG, read_metrics
+
+PAPER_CARTPOLE = {"rivc-no-gio": 0.75, "rivc-no-quant": 0.75, "r-stdp": 0.14, "fpnn-cvi": 1.0}
+"""Final reward relative to RIVC on CartPole, as the paper reports it (docs/method.md §8)."""
+PAPER_VISUAL_SERVO = {"rivc-no-gio": 0.83}
+
+METHOD_GROUPS = ("rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "drl2snn-nobias",
+                 "fpnn-cvi", "r-stdp")
+ROBOT_GROUPS = ("rivc", "drl2snn", "rivc__random", "drl2snn__random")
+
+
+@dataclass
+class Grid:
+    """Every finished or partial run under a folder, grouped ``preset → curve → seeds``."""
+
+    root: Path
+    runs: dict[str, dict[str, dict[int, list[dict]]]]
+
+    def curves(self, preset: str) -> dict[str, list[list[dict]]]:
+        return {g: [rows for _, rows in sorted(seeds.items())]
+                for g, seeds in self.runs.get(preset, {}).items()}
+
+    def seeds(self, preset: str, group: str) -> int:
+        return len(self.runs.get(preset, {}).get(group, {}))
+
+
+def load_grid(root: Path) -> Grid:
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"{root} is not a folder")
+    runs: dict = {}
+    for cfg in sorted(root.glob("*/*/seed*/" + CONFIG)):
+        run_dir = cfg.parent
+        rows = read_metrics(run_dir)
+        if not rows:
+            continue
+        preset, group, seed = run_dir.parent.parent.name, run_dir.parent.name, run_dir.name
+        runs.setdefault(preset, {}).setdefault(group, {})[int(seed[4:])] = rows
+    if not runs:
+        raise ValueError(f"no runs under {root} (expected {root}/<preset>/<method>/seed<N>/)")
+    return Grid(root, runs)
+
+
+# ----------------------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> list[str]:
+    import io
+
+    out = []
+    for ext in ("png", "svg"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, dpi=110)
+        atomic_write_bytes(path.with_suffix("." + ext), buf.getvalue())
+        out.append(path.with_suffix("." + ext).name)
+    _plt().close(fig)
+    return out
+
+
+def _curve_band(ax, runs: list[list[dict]], label: str, key: str = "reward_mean") -> None:
+    n = min(len(r) for r in runs)
+    curves = np.asarray([[row[key] for row in r[:n]] for r in runs], dtype=float)
+    mean = curves.mean(0)
+    lo, hi = (np.percentile(curves, 2.5, axis=0), np.percentile(curves, 97.5, axis=0)) if len(
+        runs) > 1 else (mean, mean)
+    it = np.arange(1, n + 1)
+    ax.plot(it, mean, label=f"{label} (n={len(runs)})")
+    ax.fill_between(it, lo, hi, alpha=0.15)
+
+
+def figure_curves(grid: Grid, presets: list[str], path: Path, groups=None,
+                  title: str = "") -> list[str]:
+    """Learning curves per preset (mean over seeds, band: 2.5–97.5 percentiles of seeds)."""
+    plt = _plt()
+    presets = [p for p in presets if p in grid.runs]
+    if not presets:
+        return []
+    fig, axes = plt.subplots(1, len(presets), figsize=(5.5 * len(presets), 3.8), squeeze=False)
+    for ax, p in zip(axes[0], presets):
+        for g, runs in grid.curves(p).items():
+            if groups is None or g in groups:
+                _curve_band(ax, runs, g)
+        ax.set_title(p, fontsize=10)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("SNN reward per episode")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def figure_bits(grid: Grid, presets: list[str], path: Path) -> list[str]:
+    """Final reward (mean of the last 5 iterations) against k, one line per chip profile."""
+    from rivc.experiments.suites import bit_variant
+
+    plt = _plt()
+    presets = [p for p in presets if any(g.startswith("rivc__k") for g in grid.runs.get(p, {}))]
+    if not presets:
+        return []
+    fig, axes = plt.subplots(1, len(presets), figsize=(5 * len(presets), 3.6), squeeze=False)
+    for ax, p in zip(axes[0], presets):
+        for profile in BIT_PROFILES:
+            xs, ys, err = [], [], []
+            for k in BITS:
+                group = _bits_group(bit_variant(k, profile)[0])
+                runs = grid.curves(p).get(group)
+                if not runs:
+                    continue
+                m, lo, hi = stats.bootstrap_ci([stats.final_reward(r) for r in runs])
+                xs.append(str(k))
+                ys.append(m)
+                err.append((m - lo, hi - m))
+            if xs:
+                ax.errorbar(xs, ys, yerr=np.asarray(err).T, marker="o", capsize=3,
+                            label=profile)
+        ax.set_title(p, fontsize=10)
+        ax.set_xlabel("k (weight and activation bits)")
+        ax.set_ylabel("final SNN reward (95% CI)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _bits_group(variant: str) -> str:
+    return "rivc" + (f"__{variant}" if variant else "")
+
+
+def figure_agreement(grid: Grid, preset: str, path: Path, tests: list[dict]) -> list[str]:
+    """Box plots of the agreement rate per iteration (all seeds), the tests on the figure."""
+    plt = _plt()
+    data = {g: _agreements(runs) for g, runs in grid.curves(preset).items()
+            if g in ("rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn")}
+    data = {g: v for g, v in data.items() if v}
+    if not data:
+        return []
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    ax.boxplot(list(data.values()), tick_labels=[f"{g}\n(n={grid.seeds(preset, g)})"
+                                                 for g in data])
+    ax.set_ylabel("agreement rate per iteration")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3, axis="y")
+    text = "\n".join(f"{t['a']} vs {t['b']}: U = {t['statistic']:.0f}, p = {t['p_value']:.2g}"
+                     for t in tests)
+    ax.set_title(f"{preset}: agreement of argmax before/after conversion", fontsize=10)
+    ax.text(0.02, 0.03, text, transform=ax.transAxes, fontsize=7, va="bottom")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _agreements(runs: list[list[dict]]) -> list[float]:
+    return stats.agreements(runs)
+
+
+def robot_figures(grid: Grid, preset: str, root: Path, scale: str) -> list[str]:
+    """Fig. 11: RIVC and DRL2SNN on both trajectories; Fig. 12: one episode of RIVC's SNN
+    (seed 0, figure-8), target and camera angles over time."""
+    groups = set(grid.runs.get(preset, {}))
+    if not {"rivc__random", "drl2snn__random"} & groups:
+        return []
+    figs = figure_curves(grid, [preset], root / f"robot-{scale}", groups=ROBOT_GROUPS,
+                         title="PanTilt-v0: figure-8 and random trajectory")
+    run = root / preset / "rivc" / "seed0"
+    if (run / "snn_policy.safetensors").exists():
+        from rivc.render import play_episode, plot_trajectories
+
+        episode, env_id = play_episode(run, seed=0)
+        path = plot_trajectories(episode, env_id, root / f"robot-trajectory-{scale}.png")
+        if path is not None:
+            figs.append(path.name)
+    return figs
+
+
+# ------------------------------------------------------------------------------ claims
+@dataclass
+class Claim:
+    claim: str
+    ours: str
+    verdict: str
+    why: str = ""
+
+
+def _ratio_ci(a: list[float], b: list[float], zero: float, seed: int = 0):
+    """Mean of a over mean of b (both measured from ``zero``) and a bootstrap 95% interval."""
+    a, b = np.asarray(a, float) - zero, np.asarray(b, float) - zero
+    rng = np.random.default_rng(seed)
+    boots = [rng.choice(a, len(a)).mean() / rng.choice(b, len(b)).mean() for _ in range(2000)]
+    return a.mean() / b.mean(), *np.percentile(boots, [2.5, 97.5])
+
+
+def method_claims(grid: Grid, preset: str, paper: dict, zero: float) -> list[Claim]:
+    curves = grid.curves(preset)
+    if "rivc" not in curves:
+        return []
+    base = [stats.final_reward(r) for r in curves["rivc"]]
+    out = []
+    for method, want in paper.items():
+        if method not in curves:
+            continue
+        finals = [stats.final_reward(r) for r in curves[method]]
+        r, lo, hi = _ratio_ci(finals, base, zero)
+        n = min(len(finals), len(base))
+        if lo <= want <= hi:
+            verdict, why = "reproduced", ""
+        elif (want < 1) == (r < 1):
+            verdict, why = "partly", f"same side of RIVC, but {want:.2f} is outside the interval"
+        else:
+            verdict, why = "not", (f"{method} reaches {r:.2f} of RIVC here; the paper has it "
+                                   f"{'below' if want < 1 else 'at or above'} RIVC")
+        out.append(Claim(f"{preset}: {method} / RIVC = {want:.2f}",
+                         f"{r:.2f} [{lo:.2f}, {hi:.2f}] (n={n})", verdict, why))
+    return out
+
+
+def agreement_claims(grid: Grid, preset: str) -> tuple[list[Claim], list[dict]]:
+    curves = grid.curves(preset)
+    tests = []
+    for a, b in AGREEMENT_PAIRS:
+        if a in curves and b in curves:
+            t = stats.compare(_agreements(curves[a]), _agreements(curves[b]))
+            tests.append({"a": a, "b": b, **t})
+    out = []
+    for method, bound, above in (("rivc", 0.8, True), ("drl2snn", 0.6, False)):
+        if method not in curves:
+            continue
+        m, lo, hi = stats.bootstrap_ci(_agreements(curves[method]))
+        ok = lo > bound if above else hi < bound
+        near = m > bound if above else m < bound
+        out.append(Claim(f"{preset}: agreement of {method} {'above' if above else 'below'} "
+                         f"{bound:.0%}", f"{m:.3f} [{lo:.3f}, {hi:.3f}] "
+                         f"(n={grid.seeds(preset, method)} seeds)",
+                         "reproduced" if ok else "partly" if near else "not",
+                         "" if ok else "the interval crosses the bound" if near else
+                         "the mean is on the other side"))
+    return out, tests
+
+
+def bits_claim(grid: Grid, preset: str, profile: str) -> list[Claim]:
+    from rivc.experiments.suites import bit_variant
+
+    means = {}
+    for k in BITS:
+        runs = grid.curves(preset).get(_bits_group(bit_variant(k, profile)[0]))
+        if runs:
+            means[k] = float(np.mean([stats.final_reward(r) for r in runs]))
+    if len(means) < len(BITS):
+        return []
+    order = sorted(means, key=means.get, reverse=True)
+    ours = " > ".join(f"{k} ({means[k]:.0f})" for k in order)
+    best_two = set(order[:2]) == {4, 8}
+    tail = order[2:] == [2, 16, 32]
+    verdict = "reproduced" if best_two and tail else "partly" if best_two else "not"
+    why = "" if verdict == "reproduced" else (
+        "4 and 8 bits are best, the rest differ in order" if best_two else
+        f"best are {order[0]} and {order[1]} bits")
+    return [Claim(f"{preset}, {profile}: bits 4 ≈ 8 > 2 > 16 > 32", ours, verdict, why)]
+
+
+def only_rivc_learns(grid: Grid, preset: str, random_mean: float) -> list[Claim]:
+    curves = grid.curves(preset)
+    if "rivc" not in curves:
+        return []
+    learners = []
+    for method, runs in curves.items():
+        m, lo, hi = stats.bootstrap_ci([stats.final_reward(r) for r in runs])
+        if lo > random_mean and "__" not in method:
+            learners.append(method)
+    ok = learners == ["rivc"]
+    why = ("" if ok else "no method ends above random" if not learners else
+           "other methods also end above random" if "rivc" in learners else
+           "RIVC does not end above random, others do")
+    return [Claim(f"{preset}: only RIVC learns (final reward above random, {random_mean:.0f})",
+                  "above random: " + (", ".join(learners) or "none"),
+                  "reproduced" if ok else "partly" if "rivc" in learners else "not", why)]
+
+
+# ------------------------------------------------------------------------------ report
+def write_report(root: Path, progress=print) -> Path:
+    """Figures and ``report.md`` for the grid under ``root``."""
+    grid = load_grid(root)
+    lines = [f"# Reproduction report: {root}", ""]
+    figs: list[str] = []
+    claims: list[Claim] = []
+    summary: dict = {}
+    for scale, presets in TASK_PRESETS.items():
+        present = [p for p in presets.values() if p in grid.runs]
+        if not present:
+            continue
+        figs += figure_curves(grid, present, root / f"methods-{scale}", groups=METHOD_GROUPS,
+                              title=f"methods ({scale} presets)")
+        figs += robot_figures(grid, presets["PanTilt-v0"], root, scale)
+        cart, vs = presets["CartPole-v1"], presets["VisualServo-v0"]
+        claims += method_claims(grid, cart, PAPER_CARTPOLE, 0.0)
+        zero = _random_mean(vs)
+        claims += method_claims(grid, vs, PAPER_VISUAL_SERVO, zero)
+        claims += only_rivc_learns(grid, vs, zero)
+        figs += figure_bits(grid, [cart, vs], root / f"bits-{scale}")
+        for profile in BIT_PROFILES:
+            claims += bits_claim(grid, cart, profile) + bits_claim(grid, vs, profile)
+        agree, tests = agreement_claims(grid, cart)
+        claims += agree
+        figs += figure_agreement(grid, cart, root / f"agreement-{scale}", tests)
+        for p in present:
+            summary[p] = stats.summarize_runs(grid.curves(p))
+        summary.setdefault("tests", {})[cart] = tests
+    claims += hardware_claims(root)
+    lines += _claims_table(claims) + [""] + _summary_tables(summary) + [""]
+    lines += [f"![{f}]({f})" for f in figs if f.endswith(".png")]
+    atomic_write_text(root / "report.md", "\n".join(lines) + "\n")
+    atomic_write_text(root / "report.json", json.dumps(
+        {"claims": [c.__dict__ for c in claims], "summary": summary}, indent=1) + "\n")
+    progress(f"wrote {root / 'report.md'} ({len(claims)} claims, {len(figs)} figure files)")
+    return root / "report.md"
+
+
+def _random_mean(preset: str) -> float:
+    from rivc.envs.baselines import reference_returns
+    from rivc.learn.config import preset as get_preset
+
+    cfg = get_preset(preset)
+    return reference_returns(cfg.env, horizon=cfg.horizon, episodes=20)["random"]["mean"]
+
+
+def hardware_claims(root: Path) -> list[Claim]:
+    """The hardware table of ``rivc deploy report``, when a run under ``root`` has one."""
+    found = sorted(Path(root).glob("**/hardware_report.json"))
+    if not found:
+        return []
+    rep = json.loads(found[0].read_text())
+    rows = {r["target"]: r for r in rep["rows"]}
+    fp, ak = rows.get("FPNN, torch (CPU)"), rows.get("Akida engine (software, CPU)")
+    if not fp or not ak or not fp["latency_ms"] or not ak["latency_ms"]:
+        return []
+    return [Claim("Table 3: the neurochip SNN is faster than the CPU FPNN (205 → 40 ms)",
+                  f"FPNN torch {fp['latency_ms']:.3f} ms, Akida engine (software) "
+                  f"{ak['latency_ms']:.3f} ms", "partly",
+                  "no board here: the engine runs in software on a desktop CPU")]
+
+
+def _claims_table(claims: list[Claim]) -> list[str]:
+    out = ["| claim of the paper | ours (95% CI) | verdict | why |", "|---|---|---|---|"]
+    out += [f"| {c.claim} | {c.ours} | {c.verdict} | {c.why} |" for c in claims]
+    return out
+
+
+def _summary_tables(summary: dict) -> list[str]:
+    out = []
+    for preset, methods in summary.items():
+        if preset == "tests":
+            continue
+        out += [f"### {preset}", "", "| run | seeds | final (last 5) | AUC | IQM final | "
+                "agreement |", "|---|---|---|---|---|---|"]
+        for g, s in methods.items():
+            agree = "—" if s.get("agreement_mean") is None else f"{s['agreement_mean']:.3f}"
+            out.append(f"| {g} | {s['n_seeds']} | {_ci(s['final_mean'], s['final_ci'])} | "
+                       f"{_ci(s['auc_mean'], s['auc_ci'])} | "
+                       f"{_ci(s['final_iqm'], s['final_iqm_ci'])} | {agree} |")
+        out.append("")
+    return out
+
+
+def _ci(m: float, ci) -> str:
+    lo, hi = ci
+    return f"{m:.1f} [{lo:.1f}, {hi:.1f}]"

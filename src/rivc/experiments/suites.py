@@ -1,0 +1,101 @@
+"""The paper's experiments as grids of runs (docs/reproduction.md).
+
+============  ==========================================================================
+methods       Fig. 8: the methods on CartPole, the visual servo and the pan/tilt task
+bits          Fig. 9: RIVC at k = 2, 4, 8, 16, 32 on CartPole and the visual servo, with the
+              ``ideal`` profile and the ``cap8`` chip (weights/activations ≤ 8 bits)
+agreement     Fig. 10: the agreement rate per iteration of RIVC, its two ablations and DRL2SNN
+robot         Fig. 11–12: RIVC against DRL2SNN on PanTilt-v0, figure-8 and random trajectory
+============  ==========================================================================
+
+Every experiment takes a scale (``quick``: the ``*-quick`` presets, a 2-core CPU; ``paper``:
+the paper's Table 2, a GPU; ``tiny``: seconds, for tests) and a list of seeds; runs are
+shared between experiments when they are the same run (:mod:`rivc.experiments.grid`).
+"""
+
+from __future__ import annotations
+
+from rivc.experiments.grid import RunSpec
+
+EXPERIMENTS = ("methods", "bits", "agreement", "robot")
+SCALES = ("quick", "paper", "tiny")
+
+TASK_PRESETS = {
+    "tiny": {"CartPole-v1": "tiny", "VisualServo-v0": "tiny-visual-servo",
+             "PanTilt-v0": "tiny-pan-tilt"},
+    "quick": {"CartPole-v1": "cartpole-quick", "VisualServo-v0": "visual-servo-quick",
+              "PanTilt-v0": "pan-tilt-quick"},
+    "paper": {"CartPole-v1": "paper", "VisualServo-v0": "visual-servo-paper",
+              "PanTilt-v0": "pan-tilt-paper"},
+}
+"""The preset of each task at each scale."""
+
+METHODS_COMPARED = ("rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn", "drl2snn-nobias",
+                    "fpnn-cvi", "r-stdp")
+"""Fig. 8's methods, with both DRL2SNN variants (the paper's has a bias)."""
+
+AGREEMENT_METHODS = ("rivc", "rivc-no-gio", "rivc-no-quant", "drl2snn")
+AGREEMENT_PAIRS = (("rivc", "drl2snn"), ("rivc", "rivc-no-gio"), ("rivc", "rivc-no-quant"))
+"""The pairs of Fig. 10 whose agreement rates are compared by a two-sided test."""
+
+BITS = (2, 4, 8, 16, 32)
+BIT_PROFILES = ("ideal", "cap8")
+TRAJECTORIES = ("figure8", "random")
+
+
+def _specs(presets, methods, seeds, variant="", **overrides) -> list[RunSpec]:
+    return [RunSpec(p, m, s, variant, dict(overrides)) for p in presets for m in methods
+            for s in seeds]
+
+
+def bit_variant(bits: int, profile: str) -> tuple[str, dict]:
+    """(variant name, overrides) of RIVC at ``bits`` on ``profile``; the default (4 bits,
+    ideal) has no variant name, so it is the methods experiment's RIVC run."""
+    if bits == 4 and profile == "ideal":
+        return "", {}
+    return f"k{bits}-{profile}", {"bits": bits, "profile": profile}
+
+
+def experiment_specs(name: str, *, scale: str = "quick", seeds=(0, 1, 2, 3, 4),
+                     tasks: tuple[str, ...] | None = None,
+                     methods: tuple[str, ...] | None = None) -> list[RunSpec]:
+    """The runs of experiment ``name`` (``tasks`` and ``methods`` narrow the grid)."""
+    if name not in EXPERIMENTS:
+        raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {name!r}")
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    seeds = tuple(seeds)
+    if not seeds or any(not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"seeds must be non-negative integers, got {list(seeds)}")
+    presets = TASK_PRESETS[scale]
+    pick = _picker(presets, tasks)
+    if name == "methods":
+        return _specs(pick(("CartPole-v1", "VisualServo-v0", "PanTilt-v0")),
+                      methods or METHODS_COMPARED, seeds)
+    if name == "agreement":
+        return _specs(pick(("CartPole-v1",)), methods or AGREEMENT_METHODS, seeds)
+    if name == "bits":
+        out = []
+        for profile in BIT_PROFILES:
+            for bits in BITS:
+                variant, over = bit_variant(bits, profile)
+                out += _specs(pick(("CartPole-v1", "VisualServo-v0")), ("rivc",), seeds,
+                              variant, **over)
+        return list(dict.fromkeys(out))  # k = 4 is listed once per profile
+    specs = []
+    for trajectory in TRAJECTORIES:
+        variant, over = ("", {}) if trajectory == "figure8" else (
+            "random", {"env_options": ("trajectory=random",)})
+        specs += _specs(pick(("PanTilt-v0",)), methods or ("rivc", "drl2snn"), seeds, variant,
+                        **over)
+    return specs
+
+
+def _picker(presets: dict, tasks):
+    def pick(default: tuple[str, ...]) -> list[str]:
+        chosen = default if tasks is None else tuple(t for t in default if t in tasks)
+        if tasks is not None and not chosen:
+            raise ValueError(f"tasks {list(tasks)} are not in this experiment (it has "
+                             f"{list(default)})")
+        return [presets[t] for t in chosen]
+    return pick
