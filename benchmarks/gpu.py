@@ -1,0 +1,105 @@
+"""One short run that fills in the GPU numbers (docs/performance.md): update steps/s and SNN
+simulation time, on the device and on the CPU in the same run.
+
+- update step: ``fit_targets`` (the learner's own loop: noisy Q(W), forward, TD loss, backward,
+  Adam) on the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, 4-bit, for
+  ``--steps`` steps after a warm-up, on random data;
+- SNN simulation: the converted SNN of each net (rate-exact, T = 15), ms per call at batch 1
+  and at a large batch (1024 MLP / 64 CNN).
+
+Device and CPU are timed alternately over ``--rounds`` rounds; medians, and the device/CPU
+ratio. Under 5 minutes on a GPU machine with the defaults.
+
+    python benchmarks/gpu.py [--device cuda] [--rounds 3] [--steps 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from rivc.learn.convert import convert
+from rivc.learn.learners import fit_targets
+from rivc.learn.nets import cnn, mlp
+
+
+def nets():
+    torch.manual_seed(0)
+    return {"MLP 4-256-256-2": (mlp(4, (256, 256), 2, bits=4), (4,), 1024),
+            "paper CNN": (cnn((3, 84, 84), 7, bits=4, input_scale=1 / 255), (3, 84, 84), 64)}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def update_steps_per_s(net, obs_shape, device, steps: int) -> float:
+    net = net.to(device)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    n = 32 * steps
+    obs = (torch.randint(0, 256, (n, *obs_shape), device=device).to(torch.uint8)
+           if len(obs_shape) == 3 else torch.randn(n, *obs_shape, device=device))
+    actions = torch.randint(0, net.layers[-1].weight.shape[0], (n,), device=device)
+    y = torch.randn(n, device=device)
+    fit_targets(net, opt, obs[:320], actions[:320], y[:320], epochs=1, batch_size=32, seed=1)
+    _sync(device)
+    t0 = time.perf_counter()
+    _, done = fit_targets(net, opt, obs, actions, y, epochs=1, batch_size=32, seed=0)
+    _sync(device)
+    return done / (time.perf_counter() - t0)
+
+
+def snn_ms(snn, obs_shape, batch: int, device, repeats: int = 5) -> float:
+    from dataclasses import replace
+
+    snn = replace(snn, layers=tuple(replace(la, weight=la.weight.to(device))
+                                    for la in snn.layers))
+    x = (torch.randint(0, 256, (batch, *obs_shape), device=device).to(torch.uint8)
+         if len(obs_shape) == 3 else torch.randn(batch, *obs_shape, device=device))
+    snn(x)
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        snn(x)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=300)
+    args = ap.parse_args()
+    devices = [torch.device(args.device)] + ([torch.device("cpu")]
+                                             if args.device != "cpu" else [])
+    print(f"devices: {[str(d) for d in devices]}; torch {torch.__version__}, CPU threads "
+          f"{torch.get_num_threads()}" + (f", {torch.cuda.get_device_name()}"
+                                          if torch.cuda.is_available() else ""))
+    results: dict[tuple, list[float]] = {}
+    for _ in range(args.rounds):
+        for name, (net, shape, big) in nets().items():
+            snn = convert(net)
+            for d in devices:
+                steps = args.steps if name.startswith("MLP") or d.type != "cpu" else 30
+                results.setdefault((name, "update steps/s", str(d)), []).append(
+                    update_steps_per_s(net, shape, d, steps))
+                for b in (1, big):
+                    results.setdefault((name, f"SNN ms/call, batch {b}", str(d)), []).append(
+                        snn_ms(snn, shape, b, d))
+    print(f"{'net':<18} {'measure':<24} " + " ".join(f"{str(d):>12}" for d in devices)
+          + ("   device/cpu" if len(devices) > 1 else ""))
+    for key in dict.fromkeys((n, m) for n, m, _ in results):
+        med = [statistics.median(results[(*key, str(d))]) for d in devices]
+        ratio = f"   {med[0] / med[1]:10.2f}x" if len(med) > 1 else ""
+        print(f"{key[0]:<18} {key[1]:<24} " + " ".join(f"{v:12.2f}" for v in med) + ratio)
+
+
+if __name__ == "__main__":
+    main()
