@@ -94,3 +94,19 @@ def test_every_run_writes_tensorboard_scalars(tmp_path):
     assert scalars["reward/mean"] == pytest.approx([r["reward_mean"] for r in rows])
     assert scalars["agreement/rate"] == pytest.approx([r["agreement"] for r in rows])
     assert {"train/loss", "time/update_s"} <= set(scalars)
+
+
+def test_a_run_folder_with_another_config_is_not_reused(tmp_path):
+    out = tmp_path / "grid"
+    rivc("train", "--preset", "tiny", "--lr", "0.01", "--out", out / "tiny/rivc/seed0",
+         "--quiet")
+    with pytest.raises(ValueError, match="lr differ"):
+        run_grid([RunSpec("tiny", "rivc", 0)], out, workers=1)
+
+
+def test_a_config_without_an_exact_akida_model_fails_before_writing(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "rivc.cli", "train", "--preset", "tiny",
+                           "--profile", "akd1000", "--runtime", "akida", "--sigma", "2",
+                           "--out", str(tmp_path / "r")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "sigma = 1" in proc.stderr
+    assert not (tmp_path / "r").exists()

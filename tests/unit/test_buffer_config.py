@@ -71,3 +71,22 @@ def test_dict_round_trip():
     assert TrainConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError, match="unknown config keys"):
         TrainConfig.from_dict({**c.to_dict(), "colour": 1})
+
+
+def test_configs_of_rivc_0_2_migrate_or_say_why():
+    from rivc.learn.config import TrainConfig
+
+    old = {k: v for k, v in TrainConfig().to_dict().items()
+           if k not in ("runtime", "input_bounds")}
+    assert TrainConfig.from_dict({**old, "method": "drl2snn"}).method == "drl2snn-nobias"
+    assert TrainConfig.from_dict({**old, "method": "rivc"}).method == "rivc"
+    with pytest.raises(ValueError, match="akd1000 profile of rivc 0.2"):
+        TrainConfig.from_dict({**old, "profile": "akd1000"})
+
+
+def test_akd1000_records_the_bits_that_ran():
+    from rivc.learn.config import preset, resolve
+
+    assert resolve(preset("tiny", profile="akd1000", bits=8)).bits == 4
+    assert resolve(preset("tiny", profile="cap8", bits=16)).bits == 16
+    assert resolve(preset("tiny", bits=16)).bits == 16

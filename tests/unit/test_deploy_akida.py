@@ -119,3 +119,21 @@ def test_nets_that_have_no_exact_akida_model_are_refused():
         plan(even, (3, 84, 84))
     with pytest.raises(TypeError, match="QNet"):
         plan("net", (4,))
+
+
+def test_damaged_model_bytes_are_an_error_not_a_crash():
+    """The engine is native code: 64 zero bytes crash it (SIGSEGV). Bytes from outside (here:
+    through the artifact format, as from the network) are read in a child process first."""
+    import dataclasses
+
+    policy = to_policy(chip_mlp(0, hidden=(8,)), (4,))
+    bad = load_artifact(dataclasses.replace(policy, fbz=bytes(64)).to_bytes())
+    with pytest.raises(ValueError, match="crashed reading this model"):
+        bad(torch.zeros(1, 4))
+
+
+def test_padding_only_where_akida_same_is_torch_symmetric():
+    net = cnn((3, 23, 23), 2, convs=((4, 3, 2, 0), (4, 3, 3, 1)), hidden=(), bits=4,
+              input_scale=1 / 255, layer_bits=(3, 3, 3))
+    with pytest.raises(AkidaError, match="stride 3"):
+        plan(net, (3, 23, 23))

@@ -60,7 +60,7 @@ def _check_lines(target: Path, chip: str) -> tuple[bool, list]:
         if target.suffix == ".fbz":
             from rivc.runtime.akida_policy import load_akida_model
 
-            return check_fit(load_akida_model(target.read_bytes()), chip=chip)
+            return check_fit(load_akida_model(target.read_bytes(), trusted=False), chip=chip)
         from rivc.runtime.formats import load_policy_file
 
         policy = load_policy_file(target)
@@ -110,6 +110,8 @@ def _akida(args) -> int:
     from rivc.learn.akida import to_policy
 
     parts = _need_dir(args.target)
+    if parts.qnet is None:
+        raise ValueError(f"{args.target} is an R-STDP run: it has no QNN to put on a chip")
     policy = to_policy(parts.qnet, parts.obs_shape)
     out = args.out or args.target / "policy.fbz"
     atomic_write_bytes(out, policy.fbz)

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from rivc.experiments.suites import EXPERIMENTS, SCALES
@@ -57,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
                                       tasks=tuple(args.tasks) if args.tasks else None,
                                       methods=tuple(args.methods) if args.methods else None)
         specs = list(dict.fromkeys(specs))
-        run_grid(specs, args.out, workers=args.workers, ray_address=args.ray, progress=log)
+        try:
+            run_grid(specs, args.out, workers=args.workers, ray_address=args.ray, progress=log)
+        except RuntimeError as e:  # some runs failed: report the others, then say so
+            write_report(args.out, progress=log)
+            print(f"rivc experiment: error: {e}", file=sys.stderr)
+            return 1
     write_report(args.out, progress=log)
     return 0

@@ -49,10 +49,28 @@ class RunSpec:
         return preset(self.preset, method=self.method, seed=self.seed, **self.overrides)
 
 
+IGNORED_KEYS = ("iterations", "device", "threads")
+"""Config keys a reused run may differ in from its spec (the grid sets the iterations)."""
+
+
 def progress_of(spec: RunSpec, out: Path) -> int:
-    """Iterations already completed in ``spec``'s run directory (0 when absent)."""
+    """Iterations completed in ``spec``'s run directory — with their metrics *and* their
+    checkpoint (a run killed between the two is not done) — 0 when absent. A run directory
+    whose config is not the spec's is refused (``ValueError`` naming the keys)."""
+    from rivc.learn.config import resolve
+    from rivc.learn.run import checkpoint_iteration, latest_checkpoint, load_config
+
     run_dir = Path(out) / spec.name
-    return len(read_metrics(run_dir)) if (run_dir / CONFIG).exists() else 0
+    if not (run_dir / CONFIG).exists():
+        return 0
+    have, want = load_config(run_dir).to_dict(), resolve(spec.config()).to_dict()
+    differ = sorted(k for k in want if k not in IGNORED_KEYS and have.get(k) != want[k])
+    if differ:
+        raise ValueError(f"{run_dir} holds another run than the grid's ({', '.join(differ)} "
+                         "differ); move it away or use another --out")
+    ckpt = latest_checkpoint(run_dir)
+    done = checkpoint_iteration(ckpt) + 1 if ckpt is not None else 0
+    return min(len(read_metrics(run_dir)), done)
 
 
 def is_done(spec: RunSpec, out: Path) -> bool:
@@ -127,8 +145,14 @@ def run_grid(specs: list[RunSpec], out: Path, *, workers: int | None = None,
         run_on_ray(todo, out, ray_address, bar)
         return
     if workers == 1:
+        failed = []
         for s in todo:
-            bar.finished(run_one(s, str(out)), running=0)
+            try:
+                bar.finished(run_one(s, str(out)), running=0)
+            except Exception as e:  # one broken run must not stop the others
+                failed.append(s.name)
+                bar.log(f"FAILED {s.name}: {type(e).__name__}: {e}")
+        _raise_failed(failed)
         return
     _run_pool(todo, out, workers, bar)
 
@@ -149,6 +173,10 @@ def _run_pool(todo: list[RunSpec], out: Path, workers: int, bar: _Progress) -> N
                 except Exception as e:  # one broken run must not stop the others
                     failed.append(names[f])
                     bar.log(f"FAILED {names[f]}: {type(e).__name__}: {e}")
+    _raise_failed(failed)
+
+
+def _raise_failed(failed: list[str]) -> None:
     if failed:
         raise RuntimeError(f"{len(failed)} run(s) failed: {', '.join(failed)}; run the "
                            "command again to resume them")

@@ -51,8 +51,13 @@ def load_grid(root: Path) -> Grid:
     for cfg in sorted(root.glob("*/*/seed*/" + CONFIG)):
         run_dir = cfg.parent
         rows = read_metrics(run_dir)
-        if not rows:
+        try:
+            iterations = json.loads(cfg.read_text())["iterations"]
+        except (OSError, ValueError, KeyError):
             continue
+        if len(rows) < iterations:  # unfinished: runs of different lengths do not compare
+            continue
+        rows = rows[:iterations]
         preset, group, seed = run_dir.parent.parent.name, run_dir.parent.name, run_dir.name
         runs.setdefault(preset, {}).setdefault(group, {})[int(seed[4:])] = rows
     if not runs:
@@ -167,8 +172,8 @@ def figure_agreement(grid: Grid, preset: str, path: Path, tests: list[dict]) -> 
     ax.set_ylabel("agreement rate per iteration")
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3, axis="y")
-    text = "\n".join(f"{t['a']} vs {t['b']}: U = {t['statistic']:.0f}, p = {t['p_value']:.2g}"
-                     for t in tests)
+    text = "Mann–Whitney U, iterations pooled over seeds (not independent):\n" + "\n".join(
+        f"{t['a']} vs {t['b']}: U = {t['statistic']:.0f}, p = {t['p_value']:.2g}" for t in tests)
     ax.set_title(f"{preset}: agreement of argmax before/after conversion", fontsize=10)
     ax.text(0.02, 0.03, text, transform=ax.transAxes, fontsize=7, va="bottom")
     fig.tight_layout()
@@ -211,7 +216,10 @@ def _ratio_ci(a: list[float], b: list[float], zero: float, seed: int = 0):
     """Mean of a over mean of b (both measured from ``zero``) and a bootstrap 95% interval."""
     a, b = np.asarray(a, float) - zero, np.asarray(b, float) - zero
     rng = np.random.default_rng(seed)
-    boots = [rng.choice(a, len(a)).mean() / rng.choice(b, len(b)).mean() for _ in range(2000)]
+    boots = []
+    for _ in range(2000):
+        den = rng.choice(b, len(b)).mean()
+        boots.append(rng.choice(a, len(a)).mean() / den if den > 0 else np.inf)
     return a.mean() / b.mean(), *np.percentile(boots, [2.5, 97.5])
 
 
@@ -225,8 +233,12 @@ def method_claims(grid: Grid, preset: str, paper: dict, zero: float) -> list[Cla
         if method not in curves:
             continue
         finals = [stats.final_reward(r) for r in curves[method]]
-        r, lo, hi = _ratio_ci(finals, base, zero)
         n = min(len(finals), len(base))
+        if np.mean(base) - zero <= 0:
+            out.append(Claim(f"{preset}: {method} / RIVC = {want:.2f}", "no ratio (n={n})",
+                             "not", f"RIVC does not gain over the baseline ({zero:.0f})"))
+            continue
+        r, lo, hi = _ratio_ci(finals, base, zero)
         if lo <= want <= hi:
             verdict, why = "reproduced", ""
         elif (want < 1) == (r < 1):
@@ -250,7 +262,8 @@ def agreement_claims(grid: Grid, preset: str) -> tuple[list[Claim], list[dict]]:
     for method, bound, above in (("rivc", 0.8, True), ("drl2snn", 0.6, False)):
         if method not in curves:
             continue
-        m, lo, hi = stats.bootstrap_ci(_agreements(curves[method]))
+        per_seed = [float(np.mean(a)) for a in (_agreements([r]) for r in curves[method]) if a]
+        m, lo, hi = stats.bootstrap_ci(per_seed)  # seeds are the independent samples
         ok = lo > bound if above else hi < bound
         near = m > bound if above else m < bound
         out.append(Claim(f"{preset}: agreement of {method} {'above' if above else 'below'} "

@@ -50,7 +50,10 @@ def _specs(presets, methods, seeds, variant="", **overrides) -> list[RunSpec]:
 
 def bit_variant(bits: int, profile: str) -> tuple[str, dict]:
     """(variant name, overrides) of RIVC at ``bits`` on ``profile``; the default (4 bits,
-    ideal) has no variant name, so it is the methods experiment's RIVC run."""
+    ideal) has no variant name, so it is the methods experiment's RIVC run. ``cap8`` changes
+    nothing up to 8 bits, so those are the ``ideal`` runs."""
+    if profile == "cap8" and bits <= 8:
+        profile = "ideal"
     if bits == 4 and profile == "ideal":
         return "", {}
     return f"k{bits}-{profile}", {"bits": bits, "profile": profile}

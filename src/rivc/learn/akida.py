@@ -115,11 +115,11 @@ def _check_padding(layer: QConv2d, i: int, in_hw: tuple[int, int]) -> str:
     k, s, p = layer.weight.shape[-1], layer.stride, layer.padding
     if p == 0:
         return "valid"
-    if 2 * p == k - 1 and (s == 1 or all(n % 2 for n in in_hw)):
+    if 2 * p == k - 1 and (s == 1 or (s == 2 and all(n % 2 for n in in_hw))):
         return "same"  # TF's "same" pads (k−1)/2 on both sides here, as torch does
     raise AkidaError(f"layer {i}: padding {p} with kernel {k}, stride {s} on {in_hw[0]}x"
                      f"{in_hw[1]} is not Akida's 'same' (k−1)/2 on both sides; use padding 0 or "
-                     "(k−1)/2 (with stride 2 on odd sizes)")
+                     "(k−1)/2 with stride 1, or stride 2 on odd sizes")
 
 
 def _conv_hw(hw: tuple[int, int], layer: QConv2d) -> tuple[int, int]:

@@ -127,7 +127,23 @@ class TrainConfig(TaskConfig):
                 d[key] = tuple(d[key])
         if isinstance(d.get("rstdp"), dict):
             d["rstdp"] = RSTDPConfig(**d["rstdp"])
-        return cls(**d)
+        return cls(**_migrate(d))
+
+
+def _migrate(d: dict) -> dict:
+    """Configs written before ``runtime`` and ``input_bounds`` existed (rivc 0.2): their
+    ``drl2snn`` was the bias-free net, now ``drl2snn-nobias``; their ``akd1000`` profile
+    re-quantized to other grids and cannot be continued as it was."""
+    if "runtime" in d:
+        return d
+    if d.get("method") == "drl2snn":
+        d["method"] = "drl2snn-nobias"
+    if d.get("profile") == "akd1000":
+        raise ValueError("this run used the akd1000 profile of rivc 0.2 (8/4/4-bit "
+                         "re-quantization at conversion); the profile is now Akida's own grids "
+                         "(docs/deploy.md) and the run cannot be continued as it was: train a "
+                         "new one")
+    return d
 
 
 def _need(ok: bool, msg: str) -> None:
@@ -160,6 +176,9 @@ def _validate(c: TrainConfig) -> None:
         isinstance(b, (int, float)) and not isinstance(b, bool) and 0 < b < float("inf")
         for b in c.input_bounds),
           f"input_bounds must be finite numbers > 0, got {c.input_bounds!r}")
+    _need(not c.input_bounds or get_profile(c.profile).quantized_vector_input,
+          f"input_bounds apply to a profile that quantizes flat observations (akd1000), not "
+          f"to {c.profile!r}")
     _need(isinstance(c.preset, str), f"preset must be a name, got {c.preset!r}")
     _need(isinstance(c.rstdp, RSTDPConfig), "rstdp must be an RSTDPConfig")
     check_device(c.device)
@@ -191,6 +210,8 @@ def chip_input_bounds(cfg: TrainConfig, obs_shape: tuple[int, ...]) -> tuple[flo
     (the config's ``input_bounds``, else 1 for every feature: the tasks' observations are
     already scaled to about [−1, 1] at the edge, :data:`rivc.envs.registry.OBS_SCALE`), or
     ``None`` when the chip reads the observation as it is (``ideal``; camera frames)."""
+    _need(not cfg.input_bounds or len(obs_shape) == 1,
+          f"input_bounds quantize flat observations; this task's are {list(obs_shape)}")
     if not get_profile(cfg.profile).quantized_vector_input or len(obs_shape) != 1:
         return None
     bounds = cfg.input_bounds or (1.0,) * obs_shape[0]
@@ -221,6 +242,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         changes["alpha"] = 0.0
     if not method.quantized:
         changes["bits"] = FLOAT_BITS
+    else:
+        chip = get_profile(cfg.profile)
+        if chip.train_on_grid:  # the QNN is built on the chip's activation grid (config.json
+            changes["bits"] = chip.activation(cfg.bits)  # records the bits that ran)
     return cfg.replace(**changes)
 
 

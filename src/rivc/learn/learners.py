@@ -183,6 +183,19 @@ def build_net(cfg: TrainConfig, spaces: TaskSpaces) -> QNet:
     raise ValueError(f"observations must be flat [D] or images [C, H, W], got shape {obs_shape}")
 
 
+def check_buildable(cfg: TrainConfig, spaces: TaskSpaces) -> None:
+    """Raise the ``ValueError`` a run would hit at its first iteration — the network cannot be
+    built for these spaces, or (``--runtime akida``) has no exact Akida model — before the run
+    directory is written."""
+    if get_method(cfg.method).learner != "gradient":
+        return
+    net = build_net(cfg, spaces)
+    if cfg.runtime == "akida":
+        from rivc.learn.akida import plan
+
+        plan(net, tuple(spaces.obs_shape))
+
+
 def _cpu_copy(qnet: QNet) -> QNet:
     if next(qnet.parameters()).device.type == "cpu":
         return qnet

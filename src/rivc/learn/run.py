@@ -29,7 +29,7 @@ import torch
 from rivc.io import atomic_write_json, atomic_write_text
 from rivc.learn.buffer import ReplayBuffer
 from rivc.learn.config import TrainConfig, resolve
-from rivc.learn.learners import Learner, make_learner
+from rivc.learn.learners import Learner, check_buildable, make_learner
 from rivc.learn.loop import ProgressFn, format_row, run_iteration
 from rivc.runtime.collector import LocalCollector
 
@@ -53,12 +53,15 @@ class TensorBoard:
     ``tensorboard`` extra) is installed; nothing otherwise."""
 
     def __init__(self, run_dir: Path) -> None:
+        self.writer = None
         try:
             from tensorboardX import SummaryWriter
         except ImportError:
-            self.writer = None
             return
-        self.writer = SummaryWriter(str(Path(run_dir) / "tb"))
+        try:
+            self.writer = SummaryWriter(str(Path(run_dir) / "tb"))
+        except Exception as e:  # a broken tensorboardX must not stop a run
+            print(f"TensorBoard scalars off: {type(e).__name__}: {e}")
 
     def write(self, row: dict) -> None:
         if self.writer is None:
@@ -258,6 +261,7 @@ def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,
     cfg = resolve(cfg)
     collector = collector or _collector_for(cfg)  # a bad env or env option fails here,
     try:                                             # before anything is written
+        check_buildable(cfg, collector.spaces())
         run_dir = prepare_run_dir(run_dir)
     except BaseException:
         collector.close()

@@ -33,9 +33,51 @@ from rivc.runtime.inputs import DEFAULT_INPUT_LEVELS, check_input_quantization, 
 ENCODINGS = ("frames", "levels")
 
 
-def load_akida_model(fbz: bytes):
-    """``akida.Model`` from ``.fbz`` bytes (the engine reads models from a path only)."""
+CHECK_TIMEOUT_S = 60.0
+
+_CHILD_CHECK = (
+    "import sys, numpy as np, akida\n"
+    "m = akida.Model(sys.argv[1])\n"
+    "shape = tuple(m.input_shape)\n"
+    "m.forward(np.zeros((1, *shape), np.uint8))\n"
+)
+
+
+def check_fbz(fbz: bytes, *, timeout_s: float = CHECK_TIMEOUT_S) -> None:
+    """Load ``fbz`` and run one input through it in a *separate* process first: the engine is
+    native code, and damaged model bytes can crash it (measured: 64 zero bytes end the process
+    with SIGSEGV). Raises ``ValueError`` naming what happened instead."""
+    import subprocess
+    import sys
+
+    require("akida", "akida", purpose="running an Akida model")
+    fd, path = tempfile.mkstemp(suffix=".fbz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(fbz)
+        try:
+            proc = subprocess.run([sys.executable, "-c", _CHILD_CHECK, path],
+                                  capture_output=True, text=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise ValueError(f"the Akida engine did not load this model within "
+                             f"{timeout_s:.0f} s") from None
+    finally:
+        os.unlink(path)
+    if proc.returncode < 0:
+        raise ValueError(f"the Akida engine crashed reading this model (signal "
+                         f"{-proc.returncode}): the .fbz bytes are damaged")
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+        raise ValueError(f"the Akida engine cannot read this model: {last[:200]}")
+
+
+def load_akida_model(fbz: bytes, *, trusted: bool = True):
+    """``akida.Model`` from ``.fbz`` bytes (the engine reads models from a path only). Bytes
+    that did not come from this process's own builder (``trusted=False``: a file, the network)
+    are first checked in a child process (:func:`check_fbz`)."""
     akida = require("akida", "akida", purpose="running an Akida model")
+    if not trusted:
+        check_fbz(fbz)
     fd, path = tempfile.mkstemp(suffix=".fbz")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -63,6 +105,9 @@ class AkidaPolicy(Artifact):
     device: str = "software"
     """``software`` (the engine on the CPU) or ``auto`` (the first Akida device, if any)."""
     meta: dict = field(default_factory=dict, compare=False)
+    trusted: bool = field(default=True, compare=False)
+    """The bytes come from this process's builder; read from a file or the network they are
+    not, and the engine first reads them in a child process (:func:`check_fbz`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.fbz, bytes) or not self.fbz:
@@ -92,12 +137,15 @@ class AkidaPolicy(Artifact):
     @cached_property
     def model(self):
         """The engine's model, loaded once (mapped onto a device with ``device="auto"``)."""
-        model = load_akida_model(self.fbz)
+        model = load_akida_model(self.fbz, trusted=self.trusted)
         if self.device == "auto":
             akida = require("akida", "akida")
             devices = akida.devices()
             if devices:
-                model.map(devices[0])
+                try:
+                    model.map(devices[0])
+                except Exception:  # does not fit this board: the engine runs it in software
+                    model = load_akida_model(self.fbz)
         return model
 
     def encode(self, obs: Tensor) -> np.ndarray:
@@ -146,4 +194,4 @@ class AkidaPolicy(Artifact):
                    input_bounds=None if bounds is None else tuple(bounds),
                    input_levels=spec.get("input_levels", DEFAULT_INPUT_LEVELS),
                    device=spec.get("device", "software"),
-                   meta=meta if isinstance(meta, dict) else {})
+                   meta=meta if isinstance(meta, dict) else {}, trusted=False)
