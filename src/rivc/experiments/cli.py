@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", nargs="+", default=None,
                    help="only these tasks (CartPole-v1, VisualServo-v0, PanTilt-v0)")
     p.add_argument("--methods", nargs="+", default=None, help="only these methods")
+    p.add_argument("--device", default=None,
+                   help="torch device of every run's learner (cuda for --preset paper) "
+                        "[default: each preset's, cpu]")
     p.add_argument("--out", type=Path, default=Path("runs/experiments"),
                    help="the grid's folder, shared by the experiments [default: "
                         "runs/experiments]")
@@ -56,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
         for name in names:
             specs += experiment_specs(name, scale=args.preset, seeds=tuple(args.seeds),
                                       tasks=tuple(args.tasks) if args.tasks else None,
-                                      methods=tuple(args.methods) if args.methods else None)
+                                      methods=tuple(args.methods) if args.methods else None,
+                                      device=args.device)
         specs = list(dict.fromkeys(specs))
         try:
             run_grid(specs, args.out, workers=args.workers, ray_address=args.ray, progress=log)

@@ -173,11 +173,16 @@ def figure_agreement(grid: Grid, preset: str, path: Path, tests: list[dict]) -> 
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3, axis="y")
     text = "Mann–Whitney U, iterations pooled over seeds (not independent):\n" + "\n".join(
-        f"{t['a']} vs {t['b']}: U = {t['statistic']:.0f}, p = {t['p_value']:.2g}" for t in tests)
+        f"{t['a']} vs {t['b']}: U = {_num(t['statistic'], '.0f')}, p = "
+        f"{_num(t['p_value'], '.2g')}" for t in tests)
     ax.set_title(f"{preset}: agreement of argmax before/after conversion", fontsize=10)
     ax.text(0.02, 0.03, text, transform=ax.transAxes, fontsize=7, va="bottom")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _num(v, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
 
 
 def _agreements(runs: list[list[dict]]) -> list[float]:
@@ -220,7 +225,8 @@ def _ratio_ci(a: list[float], b: list[float], zero: float, seed: int = 0):
     for _ in range(2000):
         den = rng.choice(b, len(b)).mean()
         boots.append(rng.choice(a, len(a)).mean() / den if den > 0 else np.inf)
-    return a.mean() / b.mean(), *np.percentile(boots, [2.5, 97.5])
+    boots = np.sort(boots)  # a resample where RIVC gains nothing has an unbounded ratio
+    return a.mean() / b.mean(), boots[int(0.025 * len(boots))], boots[int(0.975 * len(boots))]
 
 
 def method_claims(grid: Grid, preset: str, paper: dict, zero: float) -> list[Claim]:
@@ -257,7 +263,8 @@ def agreement_claims(grid: Grid, preset: str) -> tuple[list[Claim], list[dict]]:
     for a, b in AGREEMENT_PAIRS:
         if a in curves and b in curves:
             t = stats.compare(_agreements(curves[a]), _agreements(curves[b]))
-            tests.append({"a": a, "b": b, **t})
+            tests.append({"a": a, "b": b, **{k: None if isinstance(v, float) and v != v else v
+                                             for k, v in t.items()}})  # NaN: not JSON
     out = []
     for method, bound, above in (("rivc", 0.8, True), ("drl2snn", 0.6, False)):
         if method not in curves:
@@ -348,7 +355,8 @@ def write_report(root: Path, progress=print) -> Path:
     lines += [f"![{f}]({f})" for f in figs if f.endswith(".png")]
     atomic_write_text(root / "report.md", "\n".join(lines) + "\n")
     atomic_write_text(root / "report.json", json.dumps(
-        {"claims": [c.__dict__ for c in claims], "summary": summary}, indent=1) + "\n")
+        {"claims": [c.__dict__ for c in claims], "summary": summary}, indent=1,
+        allow_nan=False) + "\n")
     progress(f"wrote {root / 'report.md'} ({len(claims)} claims, {len(figs)} figure files)")
     return root / "report.md"
 

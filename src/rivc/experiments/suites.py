@@ -61,8 +61,18 @@ def bit_variant(bits: int, profile: str) -> tuple[str, dict]:
 
 def experiment_specs(name: str, *, scale: str = "quick", seeds=(0, 1, 2, 3, 4),
                      tasks: tuple[str, ...] | None = None,
-                     methods: tuple[str, ...] | None = None) -> list[RunSpec]:
-    """The runs of experiment ``name`` (``tasks`` and ``methods`` narrow the grid)."""
+                     methods: tuple[str, ...] | None = None,
+                     device: str | None = None) -> list[RunSpec]:
+    """The runs of experiment ``name`` (``tasks`` and ``methods`` narrow the grid; ``device``
+    is the learners' torch device, which does not name a run)."""
+    specs = _experiment_specs(name, scale, seeds, tasks, methods)
+    if device is None:
+        return specs
+    return [RunSpec(s.preset, s.method, s.seed, s.variant, {**s.overrides, "device": device})
+            for s in specs]
+
+
+def _experiment_specs(name, scale, seeds, tasks, methods) -> list[RunSpec]:
     if name not in EXPERIMENTS:
         raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {name!r}")
     if scale not in SCALES:
