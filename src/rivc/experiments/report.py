@@ -351,7 +351,8 @@ def write_report(root: Path, progress=print) -> Path:
             summary[p] = stats.summarize_runs(grid.curves(p))
         summary.setdefault("tests", {})[cart] = tests
     claims += hardware_claims(root)
-    lines += _claims_table(claims) + [""] + _summary_tables(summary) + [""]
+    lines += _claims_table(claims) + [""] + _tests_table(summary.get("tests", {}))
+    lines += _summary_tables(summary) + [""]
     lines += [f"![{f}]({f})" for f in figs if f.endswith(".png")]
     atomic_write_text(root / "report.md", "\n".join(lines) + "\n")
     atomic_write_text(root / "report.json", json.dumps(
@@ -389,6 +390,19 @@ def _claims_table(claims: list[Claim]) -> list[str]:
     out = ["| claim of the paper | ours (95% CI) | verdict | why |", "|---|---|---|---|"]
     out += [f"| {c.claim} | {c.ours} | {c.verdict} | {c.why} |" for c in claims]
     return out
+
+
+def _tests_table(tests: dict) -> list[str]:
+    """The paper's pairs, two-sided Mann–Whitney U on the agreement rates (Fig. 10)."""
+    rows = [t | {"preset": p} for p, ts in tests.items() for t in ts]
+    if not rows:
+        return []
+    out = ["Agreement rates, two-sided Mann–Whitney U per pair (every iteration of every seed "
+           "pooled; iterations of one seed are not independent):", "",
+           "| task | pair | U | p | n (iterations) |", "|---|---|---|---|---|"]
+    out += [f"| {r['preset']} | {r['a']} vs {r['b']} | {_num(r['statistic'], '.0f')} | "
+            f"{_num(r['p_value'], '.2g')} | {r['n_a']} / {r['n_b']} |" for r in rows]
+    return out + [""]
 
 
 def _summary_tables(summary: dict) -> list[str]:
