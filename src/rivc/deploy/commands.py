@@ -99,19 +99,21 @@ def _check(args) -> int:
     return 0 if ok else 1
 
 
-def _need_dir(target: Path) -> RunParts:
+def _need_dir(target: Path, *, qnn: bool = False) -> RunParts:
+    """The parts of the run in ``target``; with ``qnn``, refuse a run without θq (R-STDP)."""
     if not target.is_dir():
         raise ValueError(f"{target} is not a run directory")
-    return load_run_parts(target)
+    parts = load_run_parts(target)
+    if qnn and parts.qnet is None:
+        raise ValueError(f"{target} is an R-STDP run: it has no FPNN/QNN to export")
+    return parts
 
 
 def _akida(args) -> int:
     from rivc.io import atomic_write_bytes
     from rivc.learn.akida import to_policy
 
-    parts = _need_dir(args.target)
-    if parts.qnet is None:
-        raise ValueError(f"{args.target} is an R-STDP run: it has no QNN to put on a chip")
+    parts = _need_dir(args.target, qnn=True)
     policy = to_policy(parts.qnet, parts.obs_shape)
     out = args.out or args.target / "policy.fbz"
     atomic_write_bytes(out, policy.fbz)
@@ -137,9 +139,7 @@ def _nir(args) -> int:
 def _onnx(args) -> int:
     from rivc.deploy.onnx import export_onnx
 
-    parts = _need_dir(args.target)
-    if parts.qnet is None:
-        raise ValueError(f"{args.target} is an R-STDP run: it has no FPNN/QNN")
+    parts = _need_dir(args.target, qnn=True)
     out = export_onnx(parts.qnet, args.out or args.target / "policy.onnx",
                       obs_shape=parts.obs_shape)
     print(f"wrote {out}: input obs [N, {', '.join(map(str, parts.obs_shape))}] float32, "

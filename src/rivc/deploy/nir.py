@@ -132,6 +132,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from rivc.deploy.shapes import check_obs_shape
 from rivc.extras import require
 from rivc.runtime.snn import SNN, SNNLayer
 
@@ -160,18 +161,7 @@ def _obs_shape(snn: SNN, obs_shape) -> tuple[int, ...]:
         raise ValueError("an SNN with a convolutional first layer needs obs_shape (C, H, W)")
     if obs_shape is None:
         return (first.in_size - int(snn.input_bias),)
-    try:
-        shape = tuple(obs_shape)
-    except TypeError:
-        raise ValueError(f"obs_shape must be a tuple of positive integers, got "
-                         f"{obs_shape!r}") from None
-    if not shape or not all(isinstance(d, (int, np.integer)) and not isinstance(d, bool)
-                            and d > 0 for d in shape):
-        raise ValueError(f"obs_shape must be a tuple of positive integers, got {obs_shape!r}")
-    shape = tuple(int(d) for d in shape)
-    if snn.input_bias and len(shape) not in (1, 3):
-        raise ValueError(f"a constant input (input_bias) needs [D] or [C, H, W] observations, "
-                         f"got obs_shape {shape}")
+    shape = check_obs_shape(obs_shape, input_bias=snn.input_bias)
     return shape
 
 

@@ -51,10 +51,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rivc.deploy.shapes import check_obs_shape
 from rivc.extras import require
 from rivc.learn.nets import QNet
 from rivc.learn.quant import FLOAT_BITS, QConv2d, QLinear, grid_steps
 from rivc.runtime.fpnn import FPNN
+from rivc.runtime.geometry import conv_hw
 
 FORMAT = "rivc-onnx"
 FORMAT_VERSION = "1"
@@ -132,18 +134,7 @@ def _plan(net: FPNN | QNet) -> _Plan:
 
 def _check_obs_shape(obs_shape, plan: _Plan) -> tuple[int, ...]:
     """``obs_shape`` as a tuple of positive ints that the first layer reads, else ValueError."""
-    try:
-        shape = tuple(obs_shape)
-    except TypeError:
-        raise ValueError(f"obs_shape must be a tuple of positive integers, got "
-                         f"{obs_shape!r}") from None
-    if not shape or not all(isinstance(d, (int, np.integer)) and not isinstance(d, bool)
-                            and d > 0 for d in shape):
-        raise ValueError(f"obs_shape must be a tuple of positive integers, got {obs_shape!r}")
-    shape = tuple(int(d) for d in shape)
-    if plan.input_bias and len(shape) not in (1, 3):
-        raise ValueError(f"a constant input (input_bias) needs [D] or [C, H, W] observations, "
-                         f"got obs_shape {shape}")
+    shape = check_obs_shape(obs_shape, input_bias=plan.input_bias)
     if plan.input_bounds is not None and shape != (len(plan.input_bounds),):
         raise ValueError(f"the net quantizes {len(plan.input_bounds)} input features "
                          f"(input_bounds), got obs_shape {shape}")
@@ -166,7 +157,7 @@ def _layer_output(feat: tuple[int, ...], layer: _Layer, i: int, obs_shape) -> tu
         raise ValueError(f"{where}: it gets an input of shape {list(feat)}, not [C, H, W] "
                          f"with C = {w.shape[1]}")
     p, s = layer.padding, layer.stride
-    hw = tuple((d + 2 * p - k) // s + 1 for d, k in zip(feat[1:], w.shape[2:]))
+    hw = conv_hw(feat[1:], tuple(w.shape[2:]), s, p)
     if min(hw) < 1:
         raise ValueError(f"{where}: no pixels are left of a {feat[1]}x{feat[2]} input")
     return (w.shape[0], *hw)

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rivc.io import atomic_write_text
+from rivc.runtime.geometry import conv_hw
 
 ENERGY_PJ = {"fp32_mac": 3.7 + 0.9, "fp32_add": 0.9, "int8_add": 0.03, "int8_mac": 0.2 + 0.03}
 """Energy per operation (pJ), 45 nm CMOS: M. Horowitz, "Computing's energy problem (and what we
@@ -69,7 +70,7 @@ def _layer_geometry(layers, obs_shape) -> list[tuple[str, Tensor, int, int, int]
     for kind, w, stride, pad in layers:
         if kind == "conv":
             k = w.shape[-1]
-            hw = tuple((n + 2 * pad - k) // stride + 1 for n in hw)
+            hw = conv_hw(hw, k, stride, pad)
             out.append((kind, w, stride, pad, w.shape[0] * hw[0] * hw[1]))
         else:
             out.append((kind, w, 1, 0, w.shape[0]))
@@ -115,10 +116,11 @@ def akida_ops(qnet, obs: Tensor) -> dict:
     """Per action on Akida: the input layer's MACs and one accumulate per non-zero activation
     event and outgoing synapse (mean over ``obs``)."""
     from rivc.learn.akida import qnn_levels
-    from rivc.learn.convert import convert
+    from rivc.learn.quant import QConv2d
 
-    snn = convert(qnet)  # the same layers and geometry as θq
-    geo = _layer_geometry(_snn_layers(snn), tuple(obs.shape[1:]))
+    layers = [("conv" if isinstance(la, QConv2d) else "linear", la.weight.detach(),
+               getattr(la, "stride", 1), getattr(la, "padding", 0)) for la in qnet.layers]
+    geo = _layer_geometry(layers, tuple(obs.shape[1:]))
     levels = qnn_levels(qnet, obs)[:-1]
     ev = torch.zeros(len(obs), dtype=torch.float64)
     for (kind, w, stride, pad, _), a in zip(geo[1:], levels):

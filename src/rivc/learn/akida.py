@@ -40,6 +40,7 @@ from rivc.extras import require
 from rivc.learn.nets import QNet
 from rivc.learn.quant import FLOAT_BITS, QConv2d, grid_steps, weight_levels
 from rivc.runtime.akida_policy import AkidaPolicy
+from rivc.runtime.geometry import conv_hw
 
 FRAME_LEVELS = 255
 """uint8 frames: ``x/255`` reaches the QNN, ``x`` the chip."""
@@ -124,7 +125,7 @@ def _check_padding(layer: QConv2d, i: int, in_hw: tuple[int, int]) -> str:
 
 def _conv_hw(hw: tuple[int, int], layer: QConv2d) -> tuple[int, int]:
     k, s, p = layer.weight.shape[-1], layer.stride, layer.padding
-    return tuple((n + 2 * p - k) // s + 1 for n in hw)
+    return conv_hw(hw, k, s, p)
 
 
 def _int_weight(layer) -> tuple[np.ndarray, int]:

@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from rivc.learn.quant import QConv2d, QLinear, check_bits, relu_q
+from rivc.runtime.geometry import conv_hw
 from rivc.runtime.inputs import (
     DEFAULT_INPUT_LEVELS,
     check_input_quantization,
@@ -171,7 +172,7 @@ def conv_output_hw(hw: tuple[int, int], convs: tuple[tuple[int, ...], ...]) -> t
     h, w = hw
     for i, spec in enumerate(convs):
         _, k, s, p = _conv(spec)
-        h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
+        h, w = conv_hw((h, w), k, s, p)
         if h < 1 or w < 1:
             raise ValueError(f"convolution {i} (kernel {k}, stride {s}, padding {p}) leaves no "
                              f"pixels of a {hw[0]}x{hw[1]} input")

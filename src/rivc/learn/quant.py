@@ -175,7 +175,20 @@ def activation_levels(x: Tensor, bits: int) -> Tensor:
     return torch.round(n * x.detach().clamp(0.0, 1.0))
 
 
-class QLinear(nn.Module):
+class _QLayer(nn.Module):
+    """What QLinear and QConv2d share: the fp32 master weight ``weight`` and its ``bits``."""
+
+    weight: nn.Parameter
+    bits: int
+
+    def quantized_weight(
+        self, *, noise: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """θq of this layer, ``Q(W)`` (with update noise when ``noise``)."""
+        return quantize_weight(self.weight, self.bits, noise=noise, generator=generator)
+
+
+class QLinear(_QLayer):
     """Bias-free fully connected layer whose forward pass uses ``Q(W)`` (docs/method.md §2).
 
     The only parameter is the fp32 master weight ``weight`` (θf), shape ``[out, in]``.
@@ -190,12 +203,6 @@ class QLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(out_features, in_features))
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
 
-    def quantized_weight(
-        self, *, noise: bool = False, generator: torch.Generator | None = None
-    ) -> Tensor:
-        """θq of this layer, ``Q(W)`` (with update noise when ``noise``)."""
-        return quantize_weight(self.weight, self.bits, noise=noise, generator=generator)
-
     def forward(
         self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None
     ) -> Tensor:
@@ -206,7 +213,7 @@ class QLinear(nn.Module):
         return f"in_features={i}, out_features={o}, bits={self.bits}, bias=False"
 
 
-class QConv2d(nn.Module):
+class QConv2d(_QLayer):
     """Bias-free 2-D convolution whose forward pass uses ``Q(W)``; weight ``[out, in, kh, kw]``."""
 
     def __init__(
@@ -235,11 +242,6 @@ class QConv2d(nn.Module):
         self.padding = padding
         self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
-
-    def quantized_weight(
-        self, *, noise: bool = False, generator: torch.Generator | None = None
-    ) -> Tensor:
-        return quantize_weight(self.weight, self.bits, noise=noise, generator=generator)
 
     def forward(
         self, x: Tensor, *, noise: bool = False, generator: torch.Generator | None = None

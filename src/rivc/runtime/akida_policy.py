@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -43,6 +44,18 @@ _CHILD_CHECK = (
 )
 
 
+@contextmanager
+def _fbz_file(fbz: bytes):
+    """A temporary ``.fbz`` file holding ``fbz`` (the engine reads models from a path only)."""
+    fd, path = tempfile.mkstemp(suffix=".fbz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(fbz)
+        yield path
+    finally:
+        os.unlink(path)
+
+
 def check_fbz(fbz: bytes, *, timeout_s: float = CHECK_TIMEOUT_S) -> None:
     """Load ``fbz`` and run one input through it in a *separate* process first: the engine is
     native code, and damaged model bytes can crash it (measured: 64 zero bytes end the process
@@ -51,18 +64,13 @@ def check_fbz(fbz: bytes, *, timeout_s: float = CHECK_TIMEOUT_S) -> None:
     import sys
 
     require("akida", "akida", purpose="running an Akida model")
-    fd, path = tempfile.mkstemp(suffix=".fbz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(fbz)
+    with _fbz_file(fbz) as path:
         try:
             proc = subprocess.run([sys.executable, "-c", _CHILD_CHECK, path],
                                   capture_output=True, text=True, timeout=timeout_s)
         except subprocess.TimeoutExpired:
             raise ValueError(f"the Akida engine did not load this model within "
                              f"{timeout_s:.0f} s") from None
-    finally:
-        os.unlink(path)
     if proc.returncode < 0:
         raise ValueError(f"the Akida engine crashed reading this model (signal "
                          f"{-proc.returncode}): the .fbz bytes are damaged")
@@ -78,13 +86,8 @@ def load_akida_model(fbz: bytes, *, trusted: bool = True):
     akida = require("akida", "akida", purpose="running an Akida model")
     if not trusted:
         check_fbz(fbz)
-    fd, path = tempfile.mkstemp(suffix=".fbz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(fbz)
+    with _fbz_file(fbz) as path:
         return akida.Model(path)
-    finally:
-        os.unlink(path)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from rivc import protocol as P
 from rivc.envs import make_env
 from rivc.runtime.collector import Runtime, env_spaces
 from rivc.runtime.formats import FORMATS, ArtifactError, load_artifact
+from rivc.runtime.geometry import conv_hw
 from rivc.runtime.rollout import run_episodes
 from rivc.runtime.sampler import SoftmaxPolicy
 from rivc.transitions import TRANSITION_FIELDS
@@ -84,7 +85,7 @@ def neuron_steps(runtime: Runtime, obs_shape) -> int:
     hw, total = (list(obs_shape[1:]) if len(obs_shape) == 3 else [1, 1]), 0
     for kind, shape, stride, padding in layers:
         if kind == "conv":
-            hw = [max(0, (n + 2 * padding - shape[-1]) // max(1, stride) + 1) for n in hw]
+            hw = [max(0, n) for n in conv_hw(hw, shape[-1], max(1, stride), padding)]
             total += shape[0] * hw[0] * hw[1]
         else:
             total += shape[0]

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rivc.runtime.geometry import conv_hw
 from rivc.runtime.inputs import prepare_input
 from rivc.runtime.neuron import IFNeuron, get_neuron
 
@@ -136,7 +137,7 @@ def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
         out = layer.weight.shape[0]
         if layer.kind == "conv" and hw is not None:
             k = layer.weight.shape[-1]
-            hw = tuple((n + 2 * layer.padding - k) // layer.stride + 1 for n in hw)
+            hw = conv_hw(hw, k, layer.stride, layer.padding)
             largest = max(largest, out * hw[0] * hw[1])
         else:
             largest = max(largest, out)
