@@ -49,8 +49,9 @@ class RunSpec:
         return preset(self.preset, method=self.method, seed=self.seed, **self.overrides)
 
 
-IGNORED_KEYS = ("iterations", "device", "threads")
-"""Config keys a reused run may differ in from its spec (the grid sets the iterations)."""
+IGNORED_KEYS = ("iterations", "device", "threads", "compile")
+"""Config keys a reused run may differ in from its spec (the grid sets the iterations; device,
+threads and compile change how fast a run goes, not what it computes)."""
 
 
 def progress_of(spec: RunSpec, out: Path) -> int:

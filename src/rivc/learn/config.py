@@ -15,6 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field, fields
 
 from rivc.learn.chips import PROFILES, default_timesteps, get_profile
+from rivc.learn.fused import AUTO_MIN_STEPS, COMPILE_CHOICES
 from rivc.learn.methods import METHODS as _METHODS
 from rivc.learn.methods import get_method
 from rivc.learn.nets import parse_convs
@@ -81,6 +82,10 @@ class TrainConfig(TaskConfig):
     device: str = _f("cpu", "torch device of the learner (cpu, cuda, cuda:N, mps)")
     threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice",
                              lo=1, hi=1024)
+    compile: str = _f("auto", f"compile the update step with torch.compile, one of "
+                              f"{COMPILE_CHOICES}: auto = for updates of at least "
+                              f"{AUTO_MIN_STEPS} gradient steps; the same θf either way "
+                              "(docs/performance.md)")
     rstdp: RSTDPConfig = field(default_factory=RSTDPConfig,
                                metadata={"help": "R-STDP hyperparameters (method r-stdp)"})
 
@@ -168,6 +173,8 @@ def _validate(c: TrainConfig) -> None:
     parse_convs(c.convs)
     _need(c.neuron in NEURONS, f"neuron must be one of {NEURONS}, got {c.neuron!r}")
     _need(c.profile in PROFILES, f"profile must be one of {tuple(PROFILES)}, got {c.profile!r}")
+    _need(c.compile in COMPILE_CHOICES,
+          f"compile must be one of {COMPILE_CHOICES}, got {c.compile!r}")
     _need(c.runtime in RUNTIMES, f"runtime must be one of {RUNTIMES}, got {c.runtime!r}")
     _need(c.runtime != "akida" or (c.profile == "akd1000" and get_method(c.method).quantized),
           f"runtime akida needs profile akd1000 and a chip method (rivc, rivc-no-gio), got "

@@ -27,6 +27,14 @@ from rivc.learn.chips import get_profile
 from rivc.learn.config import TrainConfig, chip_input_bounds
 from rivc.learn.convert import agreement_rate, convert, fpnn_runtime
 from rivc.learn.cvi import cvi_targets, dqn_targets, td_loss
+from rivc.learn.fused import (
+    NoiseFeed,
+    UpdateDraws,
+    compile_failed,
+    flush_denormals,
+    should_compile,
+    step_function,
+)
 from rivc.learn.methods import Method, get_method
 from rivc.learn.nets import QNet, cnn, mlp, parse_convs
 from rivc.learn.normalize import normalize
@@ -121,31 +129,52 @@ def n_minibatches(n: int, batch_size: int) -> int:
 
 def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
                 actions: torch.Tensor, y: torch.Tensor, *, epochs: int, batch_size: int,
-                seed: int) -> tuple[float, int]:
+                seed: int, compile: str = "off") -> tuple[float, int]:
     """C epochs of minibatch regression of ``P(s, a; Q_noisy(θf))`` on fixed ``y``.
 
-    ``seed`` drives the shuffles and the weight noise. Returns the mean loss over every step
-    and the number of gradient steps.
+    ``seed`` drives the shuffles and the weight noise (:class:`rivc.learn.fused.UpdateDraws`).
+    ``compile`` (``auto``/``on``/``off``, :data:`rivc.learn.fused.COMPILE_CHOICES`) runs full
+    minibatches through the compiled step of :mod:`rivc.learn.fused`, which computes the same
+    θf; ``off`` (and a short last minibatch) uses autograd. Returns the mean loss over every
+    step and the number of gradient steps.
     """
     n = len(y)
     device = obs.device
-    rng = np.random.default_rng(seed)
-    if device.type == "cpu":
-        noise_gen = rng  # numpy's generator is ~3x faster than torch's on the CPU
-    else:
-        noise_gen = torch.Generator(device=device).manual_seed(seed)
+    per_epoch = n_minibatches(n, batch_size)
+    compiled = None
+    if should_compile(compile, epochs * per_epoch):
+        compiled = step_function(qnet, compile=True)
+    params = list(qnet.parameters())
+    draws = UpdateDraws(qnet, n=n, epochs=epochs, steps_per_epoch=per_epoch, seed=seed,
+                        device=device)
     total, steps = torch.zeros((), device=device), 0
-    for _ in range(epochs):
-        perm = torch.as_tensor(rng.permutation(n), device=device)
-        for k in range(n_minibatches(n, batch_size)):
-            idx = perm[k * batch_size : (k + 1) * batch_size]
-            p = qnet(obs[idx], noise=True, generator=noise_gen)
-            loss = td_loss(y[idx], p.gather(1, actions[idx, None]).squeeze(1))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.detach()
-            steps += 1
+    try:
+        with flush_denormals():
+            for _ in range(epochs):
+                perm = draws.permutation().to(device)
+                for k in range(per_epoch):
+                    idx = perm[k * batch_size : (k + 1) * batch_size]
+                    noise = draws.step()
+                    opt.zero_grad(set_to_none=True)
+                    if compiled is not None and len(idx) == batch_size:
+                        try:
+                            loss, grads = compiled(params, noise, obs[idx], actions[idx],
+                                                   y[idx])
+                        except Exception as err:  # no C++ compiler, an unsupported backend
+                            compile_failed(err)
+                            compiled = None
+                        else:
+                            for p, g in zip(params, grads):
+                                p.grad = g
+                    if compiled is None or len(idx) != batch_size:
+                        p_all = qnet(obs[idx], noise=True, generator=NoiseFeed(noise))
+                        loss = td_loss(y[idx], p_all.gather(1, actions[idx, None]).squeeze(1))
+                        loss.backward()
+                    opt.step()
+                    total += loss.detach()
+                    steps += 1
+    finally:
+        draws.close()
     return float(total) / max(steps, 1), steps
 
 
@@ -283,7 +312,8 @@ class GradientLearner:
         y = compute_targets(self.qnet, data, self.cfg)
         loss, steps = fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
                                   epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
-                                  seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE))
+                                  seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE),
+                                  compile=self.cfg.compile)
         self._snn = self._akida = None
         return Update(loss=loss, steps=steps)
 

@@ -66,8 +66,10 @@ def _levels(t: Tensor, n: int, noise: bool, generator) -> tuple[Tensor, float]:
     lo, hi = torch.aminmax(t)
     m = max(float(hi), -float(lo), torch.finfo(t.dtype).tiny)
     if noise:
-        nu = uniform_like(t, generator)
-        nu.add_(t, alpha=n / (2 * m)).add_((n - 1) / 2)
+        # t·c, then + r, then + (n−1)/2: each rounded once, on every CPU and GPU and in the
+        # compiled step (rivc.learn.fused); add_(t, alpha=c) would fuse the first two on
+        # AVX2/AVX-512 CPUs only
+        nu = torch.mul(t, n / (2 * m)).add_(uniform_like(t, generator)).add_((n - 1) / 2)
     else:
         nu = t * (n / (2 * m)) + n / 2
     return nu.round_().clamp_(0, n), m
@@ -108,7 +110,9 @@ class _QuantizeWeight(torch.autograd.Function):
         (t,) = ctx.saved_tensors
         m = ctx.m
         gt = g / m  # dQ/du · du/dt = 2 · 1/(2m)
-        gm = -float((g * t).sum()) / (m * m)
+        # Σ g·t in float64: exact products, and a sum whose order does not reach float32, so
+        # the compiled step (rivc.learn.fused) gets the same value
+        gm = -float((g.double() * t.double()).sum()) / (m * m)
         at_max = t.abs() == m  # d max|t| / dt = sign(t) at the max (shared if tied)
         gt.add_(torch.sign(t) * at_max, alpha=gm / max(int(at_max.sum()), 1))
         return gt.mul_(1 - t * t), None, None, None
@@ -116,7 +120,11 @@ class _QuantizeWeight(torch.autograd.Function):
 
 def uniform_like(t: Tensor, generator) -> Tensor:
     """``Uniform[0, 1)`` noise shaped like ``t``. ``generator`` is a ``torch.Generator`` or a
-    ``numpy.random.Generator`` (about 3× faster on the CPU than torch's), or ``None``."""
+    ``numpy.random.Generator`` (about 3× faster on the CPU than torch's), something with a
+    ``take(t)`` method that hands out pre-drawn noise (:class:`rivc.learn.fused.NoiseFeed`),
+    or ``None``."""
+    if hasattr(generator, "take"):
+        return generator.take(t)
     if isinstance(generator, np.random.Generator):
         r = generator.random(t.numel(), dtype=np.float32 if t.dtype == torch.float32 else None)
         return torch.from_numpy(r).to(t.device, t.dtype).view(t.shape)

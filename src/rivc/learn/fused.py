@@ -1,0 +1,323 @@
+"""The update step as one compiled graph (docs/performance.md, "Update step").
+
+One gradient step of :func:`rivc.learn.learners.fit_targets` is: ``Q_noisy(W_l)`` for every
+layer (Eq. 12–14), ``P(s, ·)``, the TD loss ``½(y − P(s, a))²`` (Eq. 15), its gradient, and
+Adam. Eager PyTorch runs that as about 500 ATen calls of a few microseconds each on tensors of
+a few thousand values: the step is dispatch-bound. Here the forward and backward passes are
+written out as one function of (θf, noise, minibatch) and compiled with ``torch.compile``
+(inductor: a few fused C++ kernels on the CPU, Triton on a GPU); Adam stays torch's fused
+Adam (``opt.step()``) and the matrix products stay the BLAS calls eager autograd makes.
+
+**Same numbers.** Every operation that rounds is the one the eager path (autograd through
+:class:`rivc.learn.quant._QuantizeWeight` and :class:`rivc.learn.quant._ReLUQ`) performs, in
+the same order and precision:
+
+- the noisy level ``n·u = t·c + r + (n−1)/2``, ``c = n/(2m)``, is three rounded float32
+  operations in both paths (no fused multiply-add, which ATen's CPU ``add_(t, alpha=c)``
+  would use on AVX2/AVX-512 only);
+- the max term's ``Σ g·t`` is a float64 sum in both paths (its order then does not matter to
+  float32), the scalar ``−Σ/(m²)/count`` in float64 as Python computes it;
+- matrix products and convolutions are the calls autograd makes, with the same layouts
+  (``grad_W = (x^T · g)^T``, ``aten.convolution_backward`` with the same output mask).
+
+:func:`step_function` returns the compiled step or, with ``compile=False``, the same
+function run eagerly; tests check θf after an epoch equal to the autograd path bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import warnings
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rivc.learn.nets import QNet
+from rivc.learn.quant import FLOAT_BITS, QConv2d, grid_steps
+
+COMPILE_CHOICES = ("auto", "on", "off")
+"""``compile`` setting of the update step: ``auto`` compiles updates of at least
+:data:`AUTO_MIN_STEPS` gradient steps (a compile costs a few seconds the first time a process
+meets a network shape), ``on`` always, ``off`` never."""
+
+AUTO_MIN_STEPS = 2000
+
+
+def should_compile(setting: str, steps: int) -> bool:
+    """Whether an update of ``steps`` gradient steps runs compiled under ``setting``."""
+    if setting not in COMPILE_CHOICES:
+        raise ValueError(f"compile must be one of {COMPILE_CHOICES}, got {setting!r}")
+    return setting == "on" or (setting == "auto" and steps >= AUTO_MIN_STEPS)
+
+
+# ------------------------------------------------------------------------------ the step
+
+
+def _layer_plan(qnet: QNet) -> tuple[tuple, ...]:
+    """Per layer: (is_conv, n or None for float weights, stride, padding, flatten before)."""
+    plan, after_conv = [], False
+    for layer in qnet.layers:
+        conv = isinstance(layer, QConv2d)
+        n = None if layer.bits >= FLOAT_BITS else grid_steps(layer.bits)
+        plan.append((conv, n, getattr(layer, "stride", 1), getattr(layer, "padding", 0),
+                     after_conv and not conv))
+        after_conv = conv
+    return tuple(plan)
+
+
+def _quantize(t: Tensor, r: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """``(Q, m)``: Q(w) from ``t = tanh w`` with noise ``r`` (Eq. 13), and ``m = max|t|``."""
+    m = torch.clamp_min(t.abs().amax(), torch.finfo(t.dtype).tiny)
+    c = (n / (2 * m.double())).float()  # Python's n/(2m) in double, rounded to float32
+    nu = t * c + r + (n - 1) / 2  # three rounded operations, as in rivc.learn.quant._levels
+    j = torch.round(nu).clamp(0, n)
+    return (2 * j - n) / n, m
+
+
+def _quantize_backward(g: Tensor, t: Tensor, m: Tensor) -> Tensor:
+    """dL/dw from dL/dQ (:class:`rivc.learn.quant._QuantizeWeight`'s backward)."""
+    gt = g / m
+    s = (g.double() * t.double()).sum()
+    at_max = t.abs() == m
+    count = torch.clamp_min(at_max.sum(), 1)
+    gm = ((-s) / (m.double() * m.double()) / count.double()).float()
+    gt = gt + torch.sign(t) * at_max * gm
+    return gt * (1 - t * t)
+
+
+def _make_step(qnet: QNet) -> Callable:
+    plan = _layer_plan(qnet)
+    relu = qnet.activation == "relu"
+    n_act = None if qnet.bits >= FLOAT_BITS else grid_steps(qnet.bits)
+    sigma = qnet.sigma
+    prepare = qnet.prepare
+    last = len(plan) - 1
+
+    def step(ws: list[Tensor], ts: list[Tensor | None], rs: list[Tensor], obs: Tensor,
+             actions: Tensor, y: Tensor) -> tuple[Tensor, list[Tensor]]:
+        qs, saved, noise = [], [], iter(rs)
+        for w, t, (_, n, *_rest) in zip(ws, ts, plan):
+            if n is None:
+                qs.append(w)
+                saved.append(None)
+            else:
+                q, m = _quantize(t, next(noise), n)
+                qs.append(q)
+                saved.append((t, m))
+        # forward, keeping what the backward pass needs
+        x = prepare(obs)
+        inputs, masks, shapes = [], [], []
+        for i, (q, (conv, _, stride, pad, flat)) in enumerate(zip(qs, plan)):
+            shapes.append(x.shape)
+            if flat:
+                x = x.flatten(1)
+            inputs.append(x)
+            z = (torch.nn.functional.conv2d(x, q, stride=stride, padding=pad) if conv
+                 else torch.nn.functional.linear(x, q))
+            if i < last:
+                if relu:
+                    x = torch.relu(z)
+                    masks.append(x > 0)
+                elif n_act is None:
+                    x = sigma * z.clamp(0.0, 1.0)
+                    masks.append((z >= 0) & (z <= 1))
+                else:
+                    masks.append((z >= 0) & (z <= 1))
+                    x = torch.round(z.clamp(0.0, 1.0) * n_act) * (sigma / n_act)
+        p_sa = z.gather(1, actions[:, None]).squeeze(1)
+        d = y - p_sa
+        # backward, as autograd runs it
+        g_psa = -((0.5 / len(y)) * (2 * d))
+        gz = torch.zeros_like(z).scatter_add(1, actions[:, None], g_psa[:, None])
+        grads: list[Tensor] = [None] * len(plan)  # type: ignore[list-item]
+        for i in range(last, -1, -1):
+            conv, _, stride, pad, flat = plan[i]
+            x, q = inputs[i], qs[i]
+            need_input = i > 0
+            if conv:
+                gx, gq, _ = torch.ops.aten.convolution_backward(
+                    gz, x, q, None, [stride, stride], [pad, pad], [1, 1], False, [0, 0], 1,
+                    [need_input, True, False])
+            else:
+                gq = gz.t().mm(x)  # = autograd's (x^T·g)^T, bit for bit (tests check)
+                gx = gz.mm(q) if need_input else None
+            g = gq if saved[i] is None else _quantize_backward(gq, *saved[i])
+            grads[i] = g.contiguous()  # the layout autograd gives a parameter's grad
+            if need_input:
+                if flat:
+                    gx = gx.reshape(shapes[i])
+                if relu:
+                    gz = torch.where(masks[i - 1], gx, 0.0)
+                else:
+                    gz = torch.where(masks[i - 1], gx * sigma, 0.0)
+        return d, grads
+
+    return step
+
+
+_COMPILED: dict = {}
+
+
+def step_function(qnet: QNet, *, compile: bool) -> Callable:
+    """The update step of ``qnet``: ``(θf list, noise list, obs, actions, y) → (loss, dL/dθf
+    list)``, compiled with ``torch.compile`` when ``compile``. Compiled functions are kept per
+    network structure, so a process compiles each shape once.
+
+    ``tanh(W)`` is computed by ATen outside the compiled graph: inductor's vectorized tanh
+    differs from ATen's in the last bit for about 1% of inputs, and Q and its gradient start
+    from it.
+    """
+    plan = _layer_plan(qnet)
+    inner = _compiled(qnet, plan) if compile else torch.no_grad()(_make_step(qnet))
+
+    @torch.no_grad()
+    def run(ws, rs, obs, actions, y):
+        ts = [None if n is None else torch.tanh(w) for w, (_, n, *_r) in zip(ws, plan)]
+        d, grads = inner(ws, ts, rs, obs, actions, y)
+        return 0.5 * d.square().mean(), grads  # td_loss, with ATen's reduction order
+
+    return run
+
+
+def _compiled(qnet: QNet, plan: tuple) -> Callable:
+    fn = _make_step(qnet)
+    key = (plan, qnet.activation, qnet.bits, qnet.sigma, qnet.input_scale,
+           qnet.input_bias, qnet.input_bounds, qnet.input_levels)
+    if key not in _COMPILED:
+        # layout_optimization off: convolutions keep eager's memory format (and its oneDNN
+        # algorithm, so the same rounding)
+        _COMPILED[key] = torch.compile(torch.no_grad()(fn), dynamic=False, fullgraph=True,
+                                       options={"layout_optimization": False})
+    return _COMPILED[key]
+
+
+def compile_failed(err: Exception) -> None:
+    """Warn once that compilation failed and the eager step is used instead."""
+    warnings.warn(f"torch.compile of the update step failed ({type(err).__name__}: "
+                  f"{str(err).splitlines()[0] if str(err) else ''}); using the eager step "
+                  "(same numbers, slower). Set compile='off' to skip the attempt.",
+                  RuntimeWarning, stacklevel=3)
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush float32 denormals to zero on this thread for the block (x86 FTZ/DAZ).
+
+    Adam's first moment of a weight whose gradient is exactly zero (a dead unit) decays by β1
+    every step and reaches the denormal range after ~800 steps, where each arithmetic operation
+    costs ~100 cycles. Flushing changes θf only where an update ``lr·m̂/(√v̂ + ε)`` of a
+    denormal moment would be visible, i.e. for weights below ~1e-27 in magnitude.
+    """
+    was = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if was:
+            torch.set_flush_denormal(False)
+
+
+# ------------------------------------------------------------------------------ random draws
+
+
+class UpdateDraws:
+    """The random draws of an update in the order the eager loop makes them: for each epoch
+    ``rng.permutation(n)``, then for each step one ``Uniform[0, 1)`` float32 draw per quantized
+    layer (``numel`` values each), all from ``numpy.random.default_rng(seed)``.
+
+    numpy's generator gives the same values whether it is asked for them one layer at a time or
+    many steps at once, so a background thread draws the next steps' noise in blocks while the
+    learner computes (numpy releases the GIL while it fills arrays). On a non-CPU device the
+    noise comes from a ``torch.Generator`` on that device, one call per layer and step, as the
+    eager loop draws it.
+    """
+
+    def __init__(self, qnet: QNet, *, n: int, epochs: int, steps_per_epoch: int, seed: int,
+                 device: torch.device, block_values: int = 1 << 21) -> None:
+        self.sizes = [(layer.weight.shape, layer.weight.numel()) for layer in qnet.layers
+                      if layer.bits < FLOAT_BITS]
+        self.per_step = sum(k for _, k in self.sizes)
+        self.n, self.epochs, self.steps = n, epochs, steps_per_epoch
+        self.device = device
+        self.rng = np.random.default_rng(seed)
+        self._block: np.ndarray | None = None
+        self._at = 0
+        if device.type == "cpu":
+            self.block_steps = max(1, block_values // max(self.per_step, 1))
+            self._q: queue.Queue = queue.Queue(maxsize=2)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._produce, daemon=True)
+            self._thread.start()
+        else:
+            self.gen = torch.Generator(device=device).manual_seed(seed)
+
+    # producer side: exactly the eager loop's order of calls on the one generator
+    def _produce(self) -> None:
+        try:
+            for _ in range(self.epochs):
+                self._put(self.rng.permutation(self.n))
+                left = self.steps
+                while left and self.per_step:
+                    k = min(left, self.block_steps)
+                    self._put(self.rng.random(k * self.per_step, dtype=np.float32))
+                    left -= k
+        except BaseException as err:  # surfaced in the consumer
+            self._put(err)
+
+    def _put(self, item) -> None:
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def _get(self):
+        item = self._q.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def permutation(self) -> Tensor:
+        """This epoch's shuffle of D (on the device)."""
+        if self.device.type == "cpu":
+            return torch.as_tensor(self._get())
+        return torch.as_tensor(self.rng.permutation(self.n), device=self.device)
+
+    def step(self) -> list[Tensor]:
+        """One step's noise, one tensor per quantized layer, in layer order."""
+        if not self.sizes:
+            return []
+        if self.device.type != "cpu":
+            return [torch.rand(shape, generator=self.gen, device=self.device)
+                    for shape, _ in self.sizes]
+        if self._block is None or self._at == len(self._block):
+            self._block, self._at = self._get(), 0
+        out = []
+        for shape, k in self.sizes:
+            out.append(torch.from_numpy(self._block[self._at:self._at + k]).view(shape))
+            self._at += k
+        return out
+
+    def close(self) -> None:
+        if self.device.type == "cpu":
+            self._stop.set()
+            self._thread.join(timeout=5)
+
+
+class NoiseFeed:
+    """Hands the eager forward pass (``QNet(x, noise=True, generator=feed)``) one step's
+    pre-drawn noise tensors, one per quantized layer in order
+    (:func:`rivc.learn.quant.uniform_like`)."""
+
+    def __init__(self, tensors: list[Tensor]) -> None:
+        self._it = iter(tensors)
+
+    def take(self, t: Tensor) -> Tensor:
+        r = next(self._it)
+        if r.shape != t.shape:
+            raise ValueError(f"noise of shape {tuple(r.shape)} for a weight of {tuple(t.shape)}")
+        return r.to(t.device, t.dtype, copy=True)  # the forward pass adds into it

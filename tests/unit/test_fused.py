@@ -1,0 +1,132 @@
+"""The compiled update step (rivc.learn.fused) computes the autograd step's θf bit for bit."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from rivc.learn.config import preset
+from rivc.learn.fused import NoiseFeed, UpdateDraws, should_compile, step_function
+from rivc.learn.learners import fit_targets, n_minibatches
+from rivc.learn.nets import cnn, mlp
+
+
+def _fit(make, obs, actions, y, compile, epochs=2):
+    torch.manual_seed(0)
+    net = make()
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3, fused=True)
+    loss, steps = fit_targets(net, opt, obs, actions, y, epochs=epochs, batch_size=32, seed=7,
+                              compile=compile)
+    return [p.detach().clone() for p in net.parameters()], loss, steps, opt
+
+
+def _data(shape, n, n_actions, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = (torch.randint(0, 256, (n, *shape), generator=g).to(torch.uint8) if len(shape) == 3
+           else torch.randn(n, *shape, generator=g) * 2)
+    return obs, torch.randint(0, n_actions, (n,), generator=g), torch.randn(n, generator=g) * 3
+
+
+CASES = {
+    # odd widths, 3 bits, a constant input, and |D| = 1010: a short last minibatch (autograd)
+    "mlp-3bit-bias": (lambda: mlp(5, (37, 29), 3, bits=3, input_bias=True), (5,), 1010, 3),
+    # the fp32 baselines: plain ReLU, float weights (FPNN-CVI, DRL2SNN)
+    "mlp-fp32-relu": (lambda: mlp(4, (48, 48), 2, bits=32, activation="relu",
+                                  input_bias=True), (4,), 640, 2),
+    # camera frames, a padded convolution, 4 bits
+    "cnn-4bit": (lambda: cnn((3, 24, 24), 4, convs=((4, 5, 2, 1), (8, 3, 2)), hidden=(16,),
+                             bits=4, input_scale=1 / 255), (3, 24, 24), 320, 4),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_compiled_step_gives_autograds_theta_bit_for_bit(case):
+    make, shape, n, n_actions = CASES[case]
+    obs, actions, y = _data(shape, n, n_actions)
+    ref, loss_ref, steps_ref, opt_ref = _fit(make, obs, actions, y, "off")
+    got, loss, steps, opt = _fit(make, obs, actions, y, "on")
+    assert steps == steps_ref == 2 * n_minibatches(n, 32)
+    for a, b in zip(ref, got):
+        assert torch.equal(a, b), float((a - b).abs().max())
+    assert loss == loss_ref
+    # Adam's moments too: the run's optimizer.safetensors is the same file
+    for p_ref, p in zip(opt_ref.param_groups[0]["params"], opt.param_groups[0]["params"]):
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(opt_ref.state[p_ref][key], opt.state[p][key])
+
+
+def test_one_step_gradients_match_autograd_with_quantized_inputs():
+    """The akd1000 profile's quantized flat inputs go through the same prepare()."""
+    net = mlp(4, (16,), 2, bits=4, input_bounds=(2.4, 3.0, 0.21, 3.5))
+    obs, actions, y = _data((4,), 32, 2)
+    noise = UpdateDraws(net, n=32, epochs=1, steps_per_epoch=1, seed=3,
+                        device=torch.device("cpu"))
+    noise.permutation()
+    rs = noise.step()
+    noise.close()
+    p = net(obs, noise=True, generator=NoiseFeed(rs))
+    loss = 0.5 * (y - p.gather(1, actions[:, None]).squeeze(1)).square().mean()
+    loss.backward()
+    loss2, grads = step_function(net, compile=False)(list(net.parameters()), rs, obs, actions, y)
+    assert float(loss2) == float(loss.detach())
+    for param, g in zip(net.parameters(), grads):
+        assert torch.equal(param.grad, g)
+
+
+def test_update_draws_are_the_per_step_numpy_stream():
+    """Drawn ahead in blocks on a thread, the values are those of one call per layer and step."""
+    net = mlp(3, (7,), 2, bits=4)
+    sizes = [layer.weight.numel() for layer in net.layers]
+    draws = UpdateDraws(net, n=50, epochs=2, steps_per_epoch=3, seed=11,
+                        device=torch.device("cpu"), block_values=40)  # blocks of 1 step
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        assert torch.equal(draws.permutation(), torch.as_tensor(rng.permutation(50)))
+        for _ in range(3):
+            got = draws.step()
+            for t, k in zip(got, sizes):
+                assert np.array_equal(t.numpy().ravel(), rng.random(k, dtype=np.float32))
+    draws.close()
+
+
+def test_compile_setting():
+    assert should_compile("auto", 2000) and not should_compile("auto", 1999)
+    assert should_compile("on", 1) and not should_compile("off", 10**6)
+    with pytest.raises(ValueError, match="compile must be one of"):
+        should_compile("yes", 5)
+    with pytest.raises(ValueError, match="compile must be one of .* got 'fast'"):
+        preset("tiny", compile="fast")
+
+
+def test_without_a_compiler_the_eager_step_runs_with_a_warning(tmp_path):
+    """A machine without a working C++ compiler: one warning, then the same θf from autograd."""
+    code = """
+import warnings, torch
+from rivc.learn.nets import mlp
+from rivc.learn.learners import fit_targets
+torch.manual_seed(0)
+obs, a, y = torch.randn(96, 4), torch.randint(0, 2, (96,)), torch.randn(96)
+out = []
+for compile in ("off", "on"):
+    torch.manual_seed(0)
+    net = mlp(4, (8,), 2, bits=4)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        fit_targets(net, opt, obs, a, y, epochs=2, batch_size=32, seed=1, compile=compile)
+    out.append(([p.detach() for p in net.parameters()], [str(x.message) for x in w]))
+same = all(torch.equal(p, q) for p, q in zip(out[0][0], out[1][0]))
+mine = [m for m in out[1][1] if "update step failed" in m]
+print(same, len(mine), len(out[0][1]))
+"""
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["True", "1", "0"], (r.stdout, r.stderr[-2000:])
