@@ -2,8 +2,9 @@
 simulation time, on the device and on the CPU in the same run.
 
 - update step: ``fit_targets`` (the learner's own loop: noisy Q(W), forward, TD loss, backward,
-  Adam) on the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, 4-bit, for
-  ``--steps`` steps after a warm-up, on random data;
+  Adam), eager (``compile off``) and compiled (``compile on``, :mod:`rivc.learn.fused`), on
+  the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, 4-bit, for ``--steps``
+  steps after a warm-up, on random data;
 - SNN simulation: the converted SNN of each net (rate-exact, T = 15), ms per call at batch 1
   and at a large batch (1024 MLP / 64 CNN).
 
@@ -37,7 +38,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def update_steps_per_s(net, obs_shape, device, steps: int) -> float:
+def update_steps_per_s(net, obs_shape, device, steps: int, compile: str = "off") -> float:
     net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     n = 32 * steps
@@ -45,10 +46,12 @@ def update_steps_per_s(net, obs_shape, device, steps: int) -> float:
            if len(obs_shape) == 3 else torch.randn(n, *obs_shape, device=device))
     actions = torch.randint(0, net.layers[-1].weight.shape[0], (n,), device=device)
     y = torch.randn(n, device=device)
-    fit_targets(net, opt, obs[:320], actions[:320], y[:320], epochs=1, batch_size=32, seed=1)
+    fit_targets(net, opt, obs[:320], actions[:320], y[:320], epochs=1, batch_size=32, seed=1,
+                compile=compile)
     _sync(device)
     t0 = time.perf_counter()
-    _, done = fit_targets(net, opt, obs, actions, y, epochs=1, batch_size=32, seed=0)
+    _, done = fit_targets(net, opt, obs, actions, y, epochs=1, batch_size=32, seed=0,
+                          compile=compile)
     _sync(device)
     return done / (time.perf_counter() - t0)
 
@@ -88,8 +91,10 @@ def main() -> None:
             snn = convert(net)
             for d in devices:
                 steps = args.steps if name.startswith("MLP") or d.type != "cpu" else 30
-                results.setdefault((name, "update steps/s", str(d)), []).append(
-                    update_steps_per_s(net, shape, d, steps))
+                for compile in ("off", "on"):  # eager autograd, the compiled step
+                    results.setdefault((name, f"update steps/s {compile:>3}", str(d)),
+                                       []).append(update_steps_per_s(net, shape, d, steps,
+                                                                     compile))
                 for b in (1, big):
                     results.setdefault((name, f"SNN ms/call, batch {b}", str(d)), []).append(
                         snn_ms(snn, shape, b, d))

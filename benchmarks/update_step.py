@@ -95,8 +95,9 @@ def bench(key, args, device):
     t0 = time.perf_counter()
     for name in CONTENDERS:  # compiles (or loads the compiled step from the cache)
         run(name, make, warm, device, seed=1)
+    warm_s = time.perf_counter() - t0
     print(f"\n## {title}, B = 32, 4-bit, noise on, {args.steps} steps per round, "
-          f"{torch.get_num_threads()} thread(s), {device}  (warm-up {time.perf_counter() - t0:.1f} s)")
+          f"{torch.get_num_threads()} thread(s), {device}  (warm-up {warm_s:.1f} s)")
     rates = {name: [] for name in CONTENDERS}
     final = {}
     for _ in range(args.rounds):

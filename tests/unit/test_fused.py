@@ -11,7 +11,13 @@ import pytest
 import torch
 
 from rivc.learn.config import preset
-from rivc.learn.fused import NoiseFeed, UpdateDraws, should_compile, step_function
+from rivc.learn.fused import (
+    AUTO_MIN_STEPS,
+    NoiseFeed,
+    UpdateDraws,
+    should_compile,
+    step_function,
+)
 from rivc.learn.learners import fit_targets, n_minibatches
 from rivc.learn.nets import cnn, mlp
 
@@ -95,7 +101,7 @@ def test_update_draws_are_the_per_step_numpy_stream():
 
 
 def test_compile_setting():
-    assert should_compile("auto", 2000) and not should_compile("auto", 1999)
+    assert should_compile("auto", AUTO_MIN_STEPS) and not should_compile("auto", AUTO_MIN_STEPS - 1)
     assert should_compile("on", 1) and not should_compile("off", 10**6)
     with pytest.raises(ValueError, match="compile must be one of"):
         should_compile("yes", 5)

@@ -44,7 +44,7 @@ COMPILE_CHOICES = ("auto", "on", "off")
 :data:`AUTO_MIN_STEPS` gradient steps (a compile costs a few seconds the first time a process
 meets a network shape), ``on`` always, ``off`` never."""
 
-AUTO_MIN_STEPS = 2000
+AUTO_MIN_STEPS = 500
 
 
 def should_compile(setting: str, steps: int) -> bool:
@@ -89,13 +89,65 @@ def _quantize_backward(g: Tensor, t: Tensor, m: Tensor) -> Tensor:
     return gt * (1 - t * t)
 
 
+def _activate(z: Tensor, act: tuple) -> tuple[Tensor, Tensor]:
+    """The hidden activation of ``z`` and the mask its backward pass uses."""
+    relu, n_act, sigma = act
+    if relu:
+        x = torch.relu(z)
+        return x, x > 0
+    inside = (z >= 0) & (z <= 1)
+    if n_act is None:
+        return sigma * z.clamp(0.0, 1.0), inside
+    return torch.round(z.clamp(0.0, 1.0) * n_act) * (sigma / n_act), inside
+
+
+def _forward(qs, plan, x, act):
+    """P and what the backward pass needs: each layer's input, activation mask, input shape."""
+    inputs, masks, shapes = [], [], []
+    last = len(plan) - 1
+    for i, (q, (conv, _, stride, pad, flat)) in enumerate(zip(qs, plan)):
+        shapes.append(x.shape)
+        if flat:
+            x = x.flatten(1)
+        inputs.append(x)
+        z = (torch.nn.functional.conv2d(x, q, stride=stride, padding=pad) if conv
+             else torch.nn.functional.linear(x, q))
+        if i < last:
+            x, mask = _activate(z, act)
+            masks.append(mask)
+    return z, inputs, masks, shapes
+
+
+def _backward(gz, qs, saved, fwd, plan, act) -> list[Tensor]:
+    """dL/dθf of every layer from dL/dP, as autograd computes it."""
+    _, inputs, masks, shapes = fwd
+    relu, _, sigma = act
+    grads: list[Tensor] = [None] * len(plan)  # type: ignore[list-item]
+    for i in range(len(plan) - 1, -1, -1):
+        conv, _, stride, pad, flat = plan[i]
+        x, q = inputs[i], qs[i]
+        need_input = i > 0
+        if conv:
+            gx, gq, _ = torch.ops.aten.convolution_backward(
+                gz, x, q, None, [stride, stride], [pad, pad], [1, 1], False, [0, 0], 1,
+                [need_input, True, False])
+        else:
+            gq = gz.t().mm(x)  # = autograd's (x^T·g)^T, bit for bit (tests check)
+            gx = gz.mm(q) if need_input else None
+        g = gq if saved[i] is None else _quantize_backward(gq, *saved[i])
+        grads[i] = g.contiguous()  # the layout autograd gives a parameter's grad
+        if need_input:
+            if flat:
+                gx = gx.reshape(shapes[i])
+            gz = torch.where(masks[i - 1], gx if relu else gx * sigma, 0.0)
+    return grads
+
+
 def _make_step(qnet: QNet) -> Callable:
     plan = _layer_plan(qnet)
-    relu = qnet.activation == "relu"
-    n_act = None if qnet.bits >= FLOAT_BITS else grid_steps(qnet.bits)
-    sigma = qnet.sigma
+    act = (qnet.activation == "relu", None if qnet.bits >= FLOAT_BITS else grid_steps(qnet.bits),
+           qnet.sigma)
     prepare = qnet.prepare
-    last = len(plan) - 1
 
     def step(ws: list[Tensor], ts: list[Tensor | None], rs: list[Tensor], obs: Tensor,
              actions: Tensor, y: Tensor) -> tuple[Tensor, list[Tensor]]:
@@ -108,53 +160,13 @@ def _make_step(qnet: QNet) -> Callable:
                 q, m = _quantize(t, next(noise), n)
                 qs.append(q)
                 saved.append((t, m))
-        # forward, keeping what the backward pass needs
-        x = prepare(obs)
-        inputs, masks, shapes = [], [], []
-        for i, (q, (conv, _, stride, pad, flat)) in enumerate(zip(qs, plan)):
-            shapes.append(x.shape)
-            if flat:
-                x = x.flatten(1)
-            inputs.append(x)
-            z = (torch.nn.functional.conv2d(x, q, stride=stride, padding=pad) if conv
-                 else torch.nn.functional.linear(x, q))
-            if i < last:
-                if relu:
-                    x = torch.relu(z)
-                    masks.append(x > 0)
-                elif n_act is None:
-                    x = sigma * z.clamp(0.0, 1.0)
-                    masks.append((z >= 0) & (z <= 1))
-                else:
-                    masks.append((z >= 0) & (z <= 1))
-                    x = torch.round(z.clamp(0.0, 1.0) * n_act) * (sigma / n_act)
-        p_sa = z.gather(1, actions[:, None]).squeeze(1)
+        fwd = _forward(qs, plan, prepare(obs), act)
+        p_sa = fwd[0].gather(1, actions[:, None]).squeeze(1)
         d = y - p_sa
-        # backward, as autograd runs it
+        # dL/dP of ½·mean((y − P(s, a))²), in autograd's order of operations
         g_psa = -((0.5 / len(y)) * (2 * d))
-        gz = torch.zeros_like(z).scatter_add(1, actions[:, None], g_psa[:, None])
-        grads: list[Tensor] = [None] * len(plan)  # type: ignore[list-item]
-        for i in range(last, -1, -1):
-            conv, _, stride, pad, flat = plan[i]
-            x, q = inputs[i], qs[i]
-            need_input = i > 0
-            if conv:
-                gx, gq, _ = torch.ops.aten.convolution_backward(
-                    gz, x, q, None, [stride, stride], [pad, pad], [1, 1], False, [0, 0], 1,
-                    [need_input, True, False])
-            else:
-                gq = gz.t().mm(x)  # = autograd's (x^T·g)^T, bit for bit (tests check)
-                gx = gz.mm(q) if need_input else None
-            g = gq if saved[i] is None else _quantize_backward(gq, *saved[i])
-            grads[i] = g.contiguous()  # the layout autograd gives a parameter's grad
-            if need_input:
-                if flat:
-                    gx = gx.reshape(shapes[i])
-                if relu:
-                    gz = torch.where(masks[i - 1], gx, 0.0)
-                else:
-                    gz = torch.where(masks[i - 1], gx * sigma, 0.0)
-        return d, grads
+        gz = torch.zeros_like(fwd[0]).scatter_add(1, actions[:, None], g_psa[:, None])
+        return d, _backward(gz, qs, saved, fwd, plan, act)
 
     return step
 
