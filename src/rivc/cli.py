@@ -83,8 +83,9 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-frame-mb", type=_positive(float, "--max-frame-mb"), default=64.0,
                    help="largest message accepted, MiB (ZeroMQ drops larger frames unread) "
                         "[default: 64]")
-    g.add_argument("--max-held", type=_positive(int, "--max-held"), default=4,
-                   help="episodes one edge may hold at a time [default: 4]")
+    g.add_argument("--max-held", type=_positive(int, "--max-held"), default=64,
+                   help="episodes one edge may hold at a time; each edge is assigned its "
+                        "share of an iteration at once, up to this [default: 64]")
     _config_options(p)
 
 
@@ -109,6 +110,10 @@ def _build_edge(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-neuron-steps", type=_positive(int, "--max-neuron-steps"),
                    default=2**26, help="refuse policies needing more timesteps × neurons per "
                                        "action (~24 bytes each) [default: 2^26]")
+    p.add_argument("--envs", type=_positive(int, "--envs"), default=None,
+                   help="copies of the task that run an assignment's episodes in lockstep "
+                        "(one batched SNN call a step) [default: 16; 1 for a task with "
+                        "hardware, e.g. PanTiltRobot-v0]")
     p.add_argument("--runtime", choices=("sim", "akida"), default="sim",
                    help="sim: rivc's SNN simulator; akida: the Akida engine runs the learner's "
                         "Akida models (on a board when akida.devices() lists one, else in "
@@ -234,7 +239,7 @@ def _cmd_edge(args: argparse.Namespace) -> int:
     edge = Edge(connect=args.connect, env_id=task.env, horizon=task.horizon,
                 edge_id=args.edge_id, secret_key=args.key, server_key=args.server_key,
                 timeout_s=args.timeout, log=lambda s: print(s, flush=True),
-                env_options=task.env_options,
+                env_options=task.env_options, envs=args.envs,
                 limits=RuntimeLimits(max_timesteps=args.max_timesteps,
                                      max_weights=args.max_weights, runtime=args.runtime,
                                      max_neuron_steps=args.max_neuron_steps))

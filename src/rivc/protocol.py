@@ -25,7 +25,7 @@ from msgspec import Meta
 
 from rivc.transitions import FIELD_DTYPES, TRANSITION_FIELDS, Transitions
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_FRAME_BYTES = 256 * 2**20
 """Frames larger than this are refused before decoding (the policy of the paper's CNN is
 ~1 MB; a CartPole sample batch of 1000 transitions ~40 kB)."""
@@ -82,6 +82,9 @@ class Capabilities(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     obs_dtype: ArrayDtype
     n_actions: Annotated[int, Meta(ge=1, le=2**16)]
     runtimes: Annotated[list[FormatName], Meta(max_length=16)]
+    lockstep: Annotated[int, Meta(ge=1, le=MAX_EPISODES_PER_MESSAGE)] = 1
+    """Episodes the edge runs at once (copies of its task); an assignment holds at most this
+    many, so that every episode of it starts at once and the episode time-out holds."""
 
 
 class Hello(Message, frozen=True, tag="hello"):

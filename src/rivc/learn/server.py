@@ -17,6 +17,8 @@ Nothing a peer sends ends or stalls the learner (docs/network.md, "Threat model"
   CURVE the edge id is the name of the key file the peer authenticated with, and a hello
   claiming another id is refused. Duplicates are detected by (session, sequence number),
   reset each iteration.
+- Work: each ``ready`` is answered with the edge's share of the iteration's episodes (one
+  assignment, run in lockstep, one ``samples`` message back; :meth:`NetworkCollector._share`).
 - Bounds: an edge holds at most ``max_held`` episodes at a time, an episode not back after
   ``episode_timeout_s`` is taken from its edge and handed to another, sessions unseen for
   ``session_timeout_s`` are dropped (and leave the metrics), at most ``max_sessions`` live at
@@ -63,6 +65,8 @@ class _Session:
     samples: int = 0
     runtimes: tuple = ()
     """The policy formats the edge runs (its hello's capabilities)."""
+    lockstep: int = 1
+    """Episodes the edge runs at once (its hello's capabilities)."""
 
 
 @dataclass
@@ -91,7 +95,7 @@ class NetworkCollector:
                  keys_dir: Path | None = None, max_transitions: int = 100_000,
                  episode_timeout_s: float = 30.0, keep_stale: bool = False,
                  log: Callable[[str], None] = print, max_frame_bytes: int = 64 * 2**20,
-                 max_held: int = 4, max_sessions: int = 1024,
+                 max_held: int = 64, max_sessions: int = 1024,
                  session_timeout_s: float | None = None) -> None:
         P.check_endpoint(bind, bind=True)
         if keys_dir is None and not P.is_loopback(bind):
@@ -283,7 +287,8 @@ class NetworkCollector:
         session = uuid.uuid4().hex[:16]
         known = any(s.edge_id == msg.edge_id for s in self.sessions.values())
         self.sessions[session] = _Session(identity, msg.edge_id, session, time.monotonic(),
-                                          runtimes=tuple(caps.runtimes))
+                                          runtimes=tuple(caps.runtimes),
+                                          lockstep=caps.lockstep)
         while len(self.sessions) > self.max_sessions:
             _, old = self.sessions.popitem(last=False)
             self.stats["sessions_evicted"] += 1
@@ -307,13 +312,30 @@ class NetworkCollector:
             hint = " (start it with --runtime akida)" if it.runtime == "rivc-akida" else ""
             raise P.ProtocolError("runtime", f"this learner sends {it.runtime} policies; edge "
                                              f"{s.edge_id} runs {list(s.runtimes)}{hint}")
-        ep = it.pending.popleft()
-        it.assigned[ep] = (s.session, time.monotonic())
-        it.given.setdefault(ep, set()).add(s.edge_id)
-        s.held.add(ep)
+        eps = [it.pending.popleft() for _ in range(min(len(it.pending), self._share(it, s)))]
+        now = time.monotonic()
+        for ep in eps:
+            it.assigned[ep] = (s.session, now)
+            it.given.setdefault(ep, set()).add(s.edge_id)
+            s.held.add(ep)
         return P.Assign(version=it.version, policy_hash=it.digest, beta=it.beta,
-                        runtime=it.runtime, episode_ids=[ep], episode_seeds=[it.resets[ep]],
-                        action_seeds=[it.action_seeds[ep]])
+                        runtime=it.runtime, episode_ids=eps,
+                        episode_seeds=[it.resets[ep] for ep in eps],
+                        action_seeds=[it.action_seeds[ep] for ep in eps])
+
+    def _share(self, it: _Iteration, s: _Session) -> int:
+        """Episodes in one assignment: the edge's share of the iteration, ``⌈E / edges⌉``
+        (edges: the live sessions), so that each edge runs its episodes in lockstep and sends
+        them back in one message — at most as many as it runs at once (``lockstep``), within
+        ``max_held``, and few enough that the samples fit one frame (``max_frame_bytes``) and
+        ``max_transitions``."""
+        spaces = self.task_spaces
+        obs_bytes = int(np.prod(spaces.obs_shape)) * np.dtype(spaces.obs_dtype).itemsize
+        episode_bytes = self.horizon * (2 * obs_bytes + 64) + 1024
+        fits = min(self.max_frame_bytes // 2 // episode_bytes,
+                   self.max_transitions // self.horizon, P.MAX_EPISODES_PER_MESSAGE)
+        share = -(-len(it.resets) // max(1, len(self.sessions)))
+        return max(1, min(share, s.lockstep, self.max_held - len(s.held), fits))
 
     def _policy(self, msg: P.GetPolicy) -> P.Policy:
         it = self.current

@@ -34,6 +34,7 @@ import zmq.auth
 
 from rivc import protocol as P
 from rivc.envs import make_env
+from rivc.envs.registry import SPACES_TWIN
 from rivc.runtime.collector import Runtime, env_spaces
 from rivc.runtime.formats import FORMATS, ArtifactError, load_artifact
 from rivc.runtime.geometry import conv_hw
@@ -62,6 +63,11 @@ class RuntimeLimits:
     runtime: str = "sim"
     """``sim``: rivc's own runtimes (SNN, FPNN, R-STDP net); ``akida``: only Akida models, run
     by the engine (on the first Akida device when one is present, else in software)."""
+
+
+DEFAULT_LOCKSTEP_ENVS = 16
+"""Copies of a simulated task an edge runs in lockstep by default (a task with hardware, one of
+:data:`rivc.envs.registry.SPACES_TWIN`, gets one)."""
 
 
 class EdgeError(RuntimeError):
@@ -133,7 +139,8 @@ class Edge:
     def __init__(self, *, connect: str, env_id: str, horizon: int, edge_id: str | None = None,
                  secret_key: Path | None = None, server_key: Path | None = None,
                  timeout_s: float = 10.0, log: Callable[[str], None] = print,
-                 env_options=(), limits: RuntimeLimits | None = None) -> None:
+                 env_options=(), limits: RuntimeLimits | None = None,
+                 envs: int | None = None) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout must be > 0 seconds, got {timeout_s!r}")
         self.connect, self.timeout_ms = connect, max(1, int(timeout_s * 1000))
@@ -152,6 +159,14 @@ class Edge:
             self.keys = (public, secret, server_public)
         self.env = make_env(env_id, horizon=horizon, options=env_options)
         self.spaces = env_spaces(self.env)
+        self.env_options = env_options
+        if envs is not None and (isinstance(envs, bool) or not isinstance(envs, int)
+                                 or not 1 <= envs <= P.MAX_EPISODES_PER_MESSAGE):
+            raise ValueError(f"envs must be an integer in 1..{P.MAX_EPISODES_PER_MESSAGE}, "
+                             f"got {envs!r}")
+        self.max_envs = envs if envs is not None else (1 if env_id in SPACES_TWIN else
+                                                        DEFAULT_LOCKSTEP_ENVS)
+        self.envs = [self.env]  # more are made when an assignment needs them
         self.ctx = zmq.Context()
         self.sock = None
         self.session: str | None = None
@@ -194,7 +209,7 @@ class Edge:
         caps = P.Capabilities(env=self.env_id, horizon=self.horizon,
                               obs_shape=list(self.spaces.obs_shape),
                               obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
-                              runtimes=self.formats())
+                              runtimes=self.formats(), lockstep=self.max_envs)
         reply = self._request(P.Hello(edge_id=self.edge_id, capabilities=caps))
         if isinstance(reply, P.Error):
             raise EdgeError(f"learner refused this edge: {P.clean(reply.message)}")
@@ -261,7 +276,11 @@ class Edge:
             return p
 
         act = SoftmaxPolicy(values, beta=assign.beta, episode_seeds=assign.action_seeds)
-        ro = run_episodes([self.env], act, seeds=assign.episode_seeds,
+        need = min(len(assign.episode_seeds), self.max_envs)
+        while len(self.envs) < need:
+            self.envs.append(make_env(self.env_id, horizon=self.horizon,
+                                      options=self.env_options))
+        ro = run_episodes(self.envs[:need], act, seeds=assign.episode_seeds,
                           policy_version=assign.version)
         t = ro.transitions
         return P.Samples(edge_id=self.edge_id, session=self.session, version=assign.version,
@@ -328,7 +347,8 @@ class Edge:
         if self.sock is not None:
             self.sock.close(0)
         self.ctx.term()
-        self.env.close()
+        for env in self.envs:
+            env.close()
 
 
 def _with_session(s: P.Samples, session: str) -> P.Samples:

@@ -85,7 +85,8 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
     """
     rule = _rule(neuron)
     c64 = c.to(torch.float64)
-    t = torch.arange(1, timesteps + 1, dtype=torch.float64).view(-1, *([1] * c.dim()))
+    t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
+        -1, *([1] * c.dim()))
     if rule.reset == "subtract":
         n = (torch.ceil(t * c64 + rule.v0) - 1.0) if rule.strict else torch.floor(
             t * c64 + rule.v0)
@@ -99,19 +100,47 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
     return n.to(torch.float32)
 
 
+def first_layer_spikes(c: Tensor, timesteps: int, neuron: str | IFNeuron) -> tuple[Tensor, Tensor]:
+    """``(spikes [T, ...], counts [...])`` of layer 1 for a constant current ``c``: the steps
+    of :func:`first_layer_cumulative`, written straight into a float32 buffer (with reset by
+    subtraction, the common case, the cumulative count is one float64 tensor updated in
+    place)."""
+    rule = _rule(neuron)
+    if rule.reset == "subtract":
+        t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
+        -1, *([1] * c.dim()))
+        n = torch.mul(t, c.to(torch.float64)).add_(rule.v0)  # t·c is exact in float64
+        if rule.strict:
+            n.ceil_().sub_(1.0)
+        else:
+            n.floor_()
+        torch.minimum(n.clamp_min_(0.0), t, out=n)
+    else:
+        n = first_layer_cumulative(c, timesteps, rule)
+    spikes = torch.empty(n.shape, dtype=torch.float32, device=n.device)
+    spikes[0] = n[0]
+    torch.sub(n[1:], n[:-1], out=spikes[1:])
+    return spikes, n[-1].to(torch.float32)
+
+
 def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron) -> Tensor:
-    """Spike trains ``[T, ...]`` of IF neurons driven by ``current[t]`` (Eq. 16–17)."""
+    """Spike trains ``[T, ...]`` of IF neurons driven by ``current[t]`` (Eq. 16–17).
+
+    Each step is three in-place operations on the whole layer: integrate, compare into the
+    spike buffer, reset (``v − ϑ·s`` and ``v·(1 − s)`` are exact for ``s`` in {0, 1})."""
     rule = _rule(neuron)
     spikes = torch.empty_like(current)
     v = torch.full_like(current[0], threshold * rule.v0)
+    fire = torch.gt if rule.strict else torch.ge
+    zero_reset = rule.reset != "subtract"
+    ones, keep = (torch.ones_like(v), torch.empty_like(v)) if zero_reset else (None, None)
     for t in range(current.shape[0]):
-        v += current[t]
-        s = v > threshold if rule.strict else v >= threshold
-        if rule.reset == "subtract":
-            v -= s * threshold
+        s = spikes[t]
+        fire(v.add_(current[t]), threshold, out=s)
+        if zero_reset:
+            v.mul_(torch.sub(ones, s, out=keep))
         else:
-            v.masked_fill_(s, 0.0)
-        spikes[t] = s
+            v.sub_(s, alpha=threshold)
     return spikes
 
 
@@ -120,6 +149,25 @@ def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
     if layer.grid == 1 or bound + layer.grid < _EXACT_F32:
         return torch.float32
     return torch.float64
+
+
+@dataclass(frozen=True)
+class Derived:
+    """What a simulation derives from θs, computed once per SNN (``SNN.derived``): layer 1's
+    weight in QNN units, each hidden layer's ``σ·W`` in the dtype it is simulated in, the
+    output weight in float64."""
+
+    first: Tensor
+    hidden: tuple[Tensor, ...]
+    out: Tensor
+
+
+def derive(snn: SNN) -> Derived:
+    first = snn.layers[0]
+    hidden = tuple((snn.sigma * la.weight).to(_hidden_dtype(snn, la))
+                   for la in snn.layers[1:-1])
+    return Derived(first=first.weight / first.grid, hidden=hidden,
+                   out=snn.layers[-1].weight.to(torch.float64))
 
 
 CHUNK_ELEMENTS = 2**21
@@ -160,21 +208,18 @@ def _simulate(snn: SNN, obs: Tensor) -> SimResult:
     x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias,
                       bounds=snn.input_bounds, levels=snn.input_levels)
     T = snn.timesteps
-    first = snn.layers[0]
-    c = _apply(first, x, first.weight / first.grid)
-    cum = first_layer_cumulative(c, T, rule)
-    spikes = torch.diff(cum, dim=0, prepend=torch.zeros_like(cum[:1]))
-    counts = [cum[-1]]
+    d = snn.derived
+    c = _apply(snn.layers[0], x, d.first)
+    spikes, count = first_layer_spikes(c, T, rule)
+    counts = [count]
     batch = x.shape[0]
-    for layer in snn.layers[1:-1]:
-        dtype = _hidden_dtype(snn, layer)
-        w = (snn.sigma * layer.weight).to(dtype)
-        flat = spikes.to(dtype).reshape(T * batch, *spikes.shape[2:])
+    for layer, w in zip(snn.layers[1:-1], d.hidden):
+        flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
         current = _apply(layer, flat, w)
         current = current.reshape(T, batch, *current.shape[1:])
         spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
         counts.append(spikes.sum(0))
     out = snn.layers[-1]
-    total = _apply(out, counts[-1].to(torch.float64), out.weight.to(torch.float64))
+    total = _apply(out, counts[-1].to(torch.float64), d.out)
     p = (snn.sigma / out.grid) * total / T
     return SimResult(p=p.to(torch.float32), counts=counts)

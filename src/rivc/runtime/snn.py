@@ -24,6 +24,7 @@ float weights) and the header metadata ``{"format": "rivc-snn", "format_version"
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import torch
@@ -32,7 +33,7 @@ from torch import Tensor
 from rivc.runtime.formats import Artifact, grid_tensor
 from rivc.runtime.inputs import DEFAULT_INPUT_LEVELS, check_input_quantization
 from rivc.runtime.neuron import IFNeuron, get_neuron
-from rivc.runtime.simulate import simulate
+from rivc.runtime.simulate import Derived, derive, simulate
 
 LAYER_KINDS = ("linear", "conv")
 
@@ -158,6 +159,12 @@ class SNN(Artifact):
                 f"sigma must be a whole number for an SNN on a weight grid, got {self.sigma!r}: "
                 "with a fractional σ a membrane can land exactly half-way between two spike "
                 "counts and the simulation would no longer be exact")
+
+    @functools.cached_property
+    def derived(self) -> Derived:
+        """Weights in the form the simulator uses them, derived once (not a field: an SNN is
+        equal to another with the same weights whatever has been cached)."""
+        return derive(self)
 
     @property
     def neuron_rule(self) -> IFNeuron:

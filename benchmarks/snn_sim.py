@@ -1,0 +1,267 @@
+"""The SNN simulator against rivc 0.2's, the hoist floor, and (when installed) its peers.
+
+Contenders, per network and batch size, on the same converted SNN (4-bit, T = 15, rate-exact)
+and the same inputs:
+
+- ``v0.2``: rivc 0.2's simulator (kept below as the baseline): layer 1's closed form as
+  several [T, N, ...] float64 tensors then ``diff``; derived weights recomputed every call;
+  five operations per IF step;
+- ``rivc``: :func:`rivc.runtime.simulate.simulate`;
+- ``floor``: the least dense work an exact simulation needs, "hoisted": layer 1's product once,
+  every hidden layer's product on the T-folded batch, the output on the counts — no neuron
+  dynamics at all (the spike trains fed to it are the simulator's own);
+- ``snntorch``, ``spikingjelly``, ``sinabs``: each installed peer set up with the same rule
+  (IF, reset by subtraction, threshold ϑ_l, initial membrane ϑ_l/2, fire on ``v ≥ ϑ``), layer
+  after layer the way their multi-step modes run (SpikingJelly ``step_mode="m"``, sinabs on
+  ``(batch, time, ...)``, snnTorch's loop over t): each layer's currents for all T steps from
+  one T-folded product, then the peer's neurons over the T steps. Layer 1 is driven by its
+  constant current (in float64, so that the peers' step-by-step sums meet rivc's exact closed
+  form), the rest by the previous layer's spikes. Install
+  them beside torch without letting pip replace it, e.g.
+  ``pip install --no-deps snntorch==1.0.0 spikingjelly==2.0.0 sinabs==3.1.3``; they are not
+  a CI requirement. Each peer's spike counts are checked equal to rivc's before it is timed.
+
+Contenders are interleaved over ``--rounds`` rounds; medians (ms per call), ranges, and ratios
+to the best peer and to the floor. Every contender's output is checked to be rivc's, bit for
+bit.
+
+    python benchmarks/snn_sim.py [--rounds 5] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import time
+
+import torch
+
+from rivc.learn.convert import convert
+from rivc.learn.nets import cnn, mlp
+from rivc.runtime.inputs import prepare_input
+from rivc.runtime.neuron import get_neuron
+from rivc.runtime.simulate import _apply, _hidden_dtype, simulate
+
+# --------------------------------------------------------------------- rivc 0.2's simulator
+
+
+def _v02_cumulative(c, T, rule):
+    c64 = c.to(torch.float64)
+    t = torch.arange(1, T + 1, dtype=torch.float64).view(-1, *([1] * c.dim()))
+    n = torch.floor(t * c64 + rule.v0)  # rate-exact (the benchmark's rule)
+    return torch.minimum(n.clamp_min(0.0), t).to(torch.float32)
+
+
+def _v02_if(current, threshold):
+    spikes = torch.empty_like(current)
+    v = torch.full_like(current[0], threshold * 0.5)
+    for t in range(current.shape[0]):
+        v += current[t]
+        s = v >= threshold
+        v -= s * threshold
+        spikes[t] = s
+    return spikes
+
+
+def v02(snn, obs):
+    rule = get_neuron(snn.neuron)
+    x = prepare_input(obs, scale=snn.input_scale)
+    T, first = snn.timesteps, snn.layers[0]
+    cum = _v02_cumulative(_apply(first, x, first.weight / first.grid), T, rule)
+    spikes = torch.diff(cum, dim=0, prepend=torch.zeros_like(cum[:1]))
+    counts, batch = [cum[-1]], x.shape[0]
+    for layer in snn.layers[1:-1]:
+        w = (snn.sigma * layer.weight).to(_hidden_dtype(snn, layer))
+        cur = _apply(layer, spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:]), w)
+        spikes = _v02_if(cur.reshape(T, batch, *cur.shape[1:]), float(layer.grid))
+        spikes = spikes.to(torch.float32)
+        counts.append(spikes.sum(0))
+    out = snn.layers[-1]
+    total = _apply(out, counts[-1].to(torch.float64), out.weight.to(torch.float64))
+    return ((snn.sigma / out.grid) * total / T).to(torch.float32)
+
+
+# --------------------------------------------------------------------- the floor
+
+
+def floor_fn(snn, obs, trains):
+    """Only the products an exact simulation must compute, on the simulator's spike trains."""
+    d = snn.derived
+    x = prepare_input(obs, scale=snn.input_scale)
+    _apply(snn.layers[0], x, d.first)
+    T, batch = snn.timesteps, x.shape[0]
+    for layer, w, s in zip(snn.layers[1:-1], d.hidden, trains):
+        _apply(layer, s.reshape(T * batch, *s.shape[2:]), w)
+    return _apply(snn.layers[-1], trains[-1].sum(0).to(torch.float64), d.out)
+
+
+def spike_trains(snn, obs):
+    """The input spike train of every layer after the first (for the floor and the peers)."""
+    from rivc.runtime.simulate import first_layer_spikes, if_layer
+
+    d = snn.derived
+    x = prepare_input(obs, scale=snn.input_scale)
+    spikes, _ = first_layer_spikes(_apply(snn.layers[0], x, d.first), snn.timesteps, "rate-exact")
+    trains, T, batch = [spikes], snn.timesteps, x.shape[0]
+    for layer, w in zip(snn.layers[1:-2], d.hidden):
+        cur = _apply(layer, spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:]), w)
+        spikes = if_layer(cur.reshape(T, batch, *cur.shape[1:]), float(layer.grid), "rate-exact")
+        trains.append(spikes.to(torch.float32))
+    return trains
+
+
+# --------------------------------------------------------------------- peers
+
+
+def _peer_layers(snn):
+    """Per layer: (kind, weight in simulation units, stride, padding, threshold)."""
+    d = snn.derived
+    out = [(snn.layers[0], d.first, 1.0)]
+    out += [(la, w, float(la.grid)) for la, w in zip(snn.layers[1:-1], d.hidden)]
+    return out
+
+
+def _run_peer(snn, obs, make_neuron, run_layer):
+    """The peer's IF neurons, layer after layer as the peers' multi-step modes run: each
+    layer's currents for all T steps from one T-folded product, then ``run_layer(neuron,
+    currents[T, ...]) -> spikes[T, ...]``. Returns the last hidden layer's spike counts."""
+    x = prepare_input(obs, scale=snn.input_scale)
+    layers = _peer_layers(snn)
+    T, batch = snn.timesteps, x.shape[0]
+    # layer 1's constant current in float64: step-by-step float32 sums would part from the
+    # closed form at near-ties (rivc's layer 1 is exact); the rest is integers in float32
+    c1 = _apply(layers[0][0], x, layers[0][1]).double()
+    spikes = run_layer(make_neuron(1.0), c1.expand(T, *c1.shape))
+    for la, w, th in layers[1:]:
+        cur = _apply(la, spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:]), w)
+        spikes = run_layer(make_neuron(th), cur.reshape(T, batch, *cur.shape[1:]))
+    return spikes.sum(0).float()
+
+
+def _snntorch():
+    import snntorch as snn_t
+
+    def make(th):
+        # reset_delay (the default): subtract ϑ at the step after a spike, i.e. from the
+        # membrane that fired — the same recurrence as rivc's; fires on v > ϑ, which equals
+        # v ≥ ϑ here (hidden membranes are half-integers, layer 1 is float64)
+        return snn_t.Leaky(beta=1.0, threshold=th, reset_mechanism="subtract",
+                           init_hidden=False)
+
+    def run(neuron, cur):  # snnTorch has no multi-step mode: its documented loop over t
+        mem = torch.full_like(cur[0], float(neuron.threshold) * 0.5)
+        out = []
+        for t in range(cur.shape[0]):
+            spk, mem = neuron(cur[t], mem)
+            out.append(spk)
+        return torch.stack(out)
+
+    return make, run
+
+
+def _spikingjelly():
+    from spikingjelly.activation_based import neuron as sj
+
+    def make(th):
+        return sj.IFNode(v_threshold=th, v_reset=None, step_mode="m")
+
+    def run(neuron, cur):
+        neuron.reset()
+        neuron.v = torch.full_like(cur[0], neuron.v_threshold * 0.5)
+        return neuron(cur)
+
+    return make, run
+
+
+def _sinabs():
+    import sinabs.layers as sl
+    from sinabs.activation import MembraneSubtract, SingleSpike
+
+    def make(th):
+        neuron = sl.IAF(spike_threshold=th, spike_fn=SingleSpike, reset_fn=MembraneSubtract(),
+                        min_v_mem=None)
+        neuron.rivc_v0 = th * 0.5
+        return neuron
+
+    def run(neuron, cur):  # sinabs takes (batch, time, ...)
+        x = cur.movedim(0, 1)
+        neuron.init_state_with_shape((x.shape[0], *x.shape[2:]))
+        neuron.v_mem = torch.full_like(x[:, 0], neuron.rivc_v0)
+        return neuron(x).movedim(1, 0)
+
+    return make, run
+
+
+def peers():
+    """The installed peers' (make_neuron, run_layer) adapters."""
+    adapters = {"snntorch": _snntorch, "spikingjelly": _spikingjelly, "sinabs": _sinabs}
+    return {name: build() for name, build in adapters.items() if importlib.util.find_spec(name)}
+
+
+# --------------------------------------------------------------------- timing
+
+
+def median_ms(fn, rounds_store, key):
+    t0 = time.perf_counter()
+    fn()
+    rounds_store.setdefault(key, []).append((time.perf_counter() - t0) * 1e3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    cases = [
+        ("MLP 4-256-256-2", mlp(4, (256, 256), 2, bits=4), (4,), (1, 1024)),
+        ("paper CNN", cnn((3, 84, 84), 5, bits=4, input_scale=1 / 255), (3, 84, 84), (1, 64)),
+    ]
+    found = peers()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); peers installed: "
+          f"{sorted(found) or 'none'}")
+    for title, net, shape, batches in cases:
+        snn = convert(net)
+        for batch in batches:
+            g = torch.Generator().manual_seed(batch)
+            obs = (torch.randint(0, 256, (batch, *shape), generator=g).to(torch.uint8)
+                   if len(shape) == 3 else torch.randn(batch, *shape, generator=g) * 0.5)
+            bench_case(f"{title}, batch {batch}, T = {snn.timesteps}", snn, obs, found,
+                       args.rounds)
+
+
+def bench_case(title, snn, obs, found, rounds) -> None:
+    ref = simulate(snn, obs)
+    assert torch.equal(v02(snn, obs), ref.p), "v0.2 and rivc differ"
+    trains = spike_trains(snn, obs)
+    fns = {"v0.2": lambda: v02(snn, obs), "rivc": lambda: simulate(snn, obs),
+           "floor": lambda: floor_fn(snn, obs, trains)}
+    for name, (make, step) in found.items():
+        counts = _run_peer(snn, obs, make, step)
+        if not torch.equal(counts, ref.counts[-1]):
+            print(f"  {name}: spike counts differ from rivc's; not timed")
+            continue
+        fns[name] = (lambda m=make, s=step: _run_peer(snn, obs, m, s))
+    for fn in fns.values():  # warm-up
+        fn()
+    times: dict[str, list[float]] = {}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            median_ms(fn, times, name)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    best_peer = min((v for k, v in med.items() if k in found), default=None)
+    print(f"\n## {title}")
+    print("| contender | ms per call (median) | range | / v0.2 | / floor |"
+          + (" / best peer |" if best_peer else ""))
+    print("|---|---|---|---|---|" + ("---|" if best_peer else ""))
+    for k, v in med.items():
+        row = (f"| {k} | {v:.3f} | {min(times[k]):.3f}–{max(times[k]):.3f} | "
+               f"{v / med['v0.2']:.2f} | {v / med['floor']:.2f} |")
+        print(row + (f" {v / best_peer:.2f} |" if best_peer else ""))
+
+
+if __name__ == "__main__":
+    main()
