@@ -278,3 +278,44 @@ def test_an_image_task_over_the_network_equals_the_in_process_run(tmp_path):
     assert [r["samples"] for r in net] == [r["samples"] for r in local] == [12, 12]
     assert [r["reward_mean"] for r in net] == [r["reward_mean"] for r in local]
     assert net[-1]["bytes_in"] > 12 * 2 * 3 * 84 * 84  # the frames really went over the wire
+
+
+def test_each_edge_gets_its_share_up_to_what_it_runs_at_once(tmp_path):
+    """E = 6 episodes, two edges: each ``ready`` is answered with ⌈6/2⌉ = 3 episodes at once,
+    or fewer for an edge that runs fewer in lockstep; the episodes are distinct."""
+    port = free_port()
+    serve = start("serve", *TINY, "--episodes", 6, "--iterations", 1, "--edges", 2,
+                  "--out", tmp_path / "run", "--bind", f"tcp://127.0.0.1:{port}")
+    ctx = zmq.Context()
+    try:
+        narrow, s_narrow = raw_client(ctx, port, "narrow")  # CAPS: lockstep 1
+        wide = ctx.socket(zmq.DEALER)
+        wide.setsockopt(zmq.LINGER, 0)
+        wide.connect(f"tcp://127.0.0.1:{port}")
+        caps = P.Capabilities(**{**{f: getattr(CAPS, f) for f in CAPS.__struct_fields__},
+                                 "lockstep": 16})
+        wide.send(encode(P.Hello(edge_id="wide", capabilities=caps)))
+        assert wide.poll(60_000)
+        s_wide = decode(wide.recv()).session
+
+        def assignment(sock, name, session):
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                sock.send(encode(P.Ready(edge_id=name, session=session)))
+                assert sock.poll(10_000)
+                reply = decode(sock.recv())
+                if isinstance(reply, P.Assign):
+                    return reply
+                assert isinstance(reply, P.Wait), reply
+                time.sleep(reply.seconds)
+            raise AssertionError("no assignment")
+
+        a = assignment(wide, "wide", s_wide)  # lockstep 16: its share, ⌈6/2⌉ = 3
+        b = assignment(narrow, "narrow", s_narrow)  # lockstep 1: one at a time
+        assert (len(a.episode_ids), len(b.episode_ids)) == (3, 1)
+        assert len(set(a.episode_ids) | set(b.episode_ids)) == 4
+        assert len(a.episode_seeds) == len(a.action_seeds) == 3
+    finally:
+        serve.kill()
+        serve.wait()
+        ctx.destroy(linger=0)
