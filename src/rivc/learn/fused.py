@@ -215,6 +215,74 @@ def compile_failed(err: Exception) -> None:
                   RuntimeWarning, stacklevel=3)
 
 
+class DirectAdam:
+    """``opt.step()`` of a fused ``torch.optim.Adam`` with one parameter group, as its two
+    kernel calls (``_foreach_add_`` on the steps, ``_fused_adam_``) on the optimizer's own
+    state: the same arithmetic and state, without ``Optimizer.step``'s Python (hooks,
+    grouping, checks: about 0.1 ms a step on the CPU). Built after the optimizer's state
+    exists (its first ``step()``); :meth:`usable` says whether ``opt`` qualifies."""
+
+    def __init__(self, opt: torch.optim.Optimizer) -> None:
+        (group,) = opt.param_groups
+        self.params = list(group["params"])
+        st = [opt.state[p] for p in self.params]
+        self.exp_avgs = [s["exp_avg"] for s in st]
+        self.exp_avg_sqs = [s["exp_avg_sq"] for s in st]
+        self.steps = [s["step"] for s in st]
+        self.kw = dict(amsgrad=False, lr=group["lr"], beta1=group["betas"][0],
+                       beta2=group["betas"][1], weight_decay=group["weight_decay"],
+                       eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
+
+    @staticmethod
+    def usable(opt: torch.optim.Optimizer) -> bool:
+        if type(opt) is not torch.optim.Adam or len(opt.param_groups) != 1:
+            return False
+        g = opt.param_groups[0]
+        ready = all(p in opt.state and "exp_avg" in opt.state[p] for p in g["params"])
+        return (ready and g.get("fused") is True and not g["amsgrad"] and not g["maximize"]
+                and not g.get("decoupled_weight_decay", False) and not g["differentiable"]
+                and not isinstance(g["lr"], Tensor)
+                and not (opt._optimizer_step_pre_hooks or opt._optimizer_step_post_hooks))
+
+    def step(self, grads: list[Tensor]) -> None:
+        torch._foreach_add_(self.steps, 1)
+        torch._fused_adam_(self.params, grads, self.exp_avgs, self.exp_avg_sqs, [],
+                           self.steps, **self.kw)
+
+
+class CompiledUpdate:
+    """One update step of ``qnet`` with ``opt``: the compiled forward and backward
+    (:func:`step_function`), then Adam (:class:`DirectAdam` where it applies, else
+    ``opt.step()``). Calling it returns the loss, or ``None`` once compilation has failed
+    (after one warning; the caller then runs the eager step)."""
+
+    def __init__(self, qnet: QNet, opt: torch.optim.Optimizer) -> None:
+        self.fn = step_function(qnet, compile=True)
+        self.opt, self.params = opt, list(qnet.parameters())
+        self.adam: DirectAdam | None = None
+        self.failed = False
+
+    def __call__(self, noise, obs, actions, y) -> Tensor | None:
+        if self.failed:
+            return None
+        try:
+            loss, grads = self.fn(self.params, noise, obs, actions, y)
+        except Exception as err:  # no C++ compiler, an unsupported backend
+            compile_failed(err)
+            self.failed = True
+            return None
+        if self.adam is None and DirectAdam.usable(self.opt):
+            self.adam = DirectAdam(self.opt)
+        if self.adam is not None:
+            self.adam.step(grads)
+        else:
+            for p, g in zip(self.params, grads):
+                p.grad = g
+            self.opt.step()
+            self.opt.zero_grad(set_to_none=True)
+        return loss
+
+
 @contextlib.contextmanager
 def flush_denormals() -> Iterator[None]:
     """Flush float32 denormals to zero on this thread for the block (x86 FTZ/DAZ).

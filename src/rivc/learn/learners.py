@@ -28,12 +28,11 @@ from rivc.learn.config import TrainConfig, chip_input_bounds
 from rivc.learn.convert import agreement_rate, convert, fpnn_runtime
 from rivc.learn.cvi import cvi_targets, dqn_targets, td_loss
 from rivc.learn.fused import (
+    CompiledUpdate,
     NoiseFeed,
     UpdateDraws,
-    compile_failed,
     flush_denormals,
     should_compile,
-    step_function,
 )
 from rivc.learn.methods import Method, get_method
 from rivc.learn.nets import QNet, cnn, mlp, parse_convs
@@ -141,10 +140,8 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
     n = len(y)
     device = obs.device
     per_epoch = n_minibatches(n, batch_size)
-    compiled = None
-    if should_compile(compile, epochs * per_epoch):
-        compiled = step_function(qnet, compile=True)
-    params = list(qnet.parameters())
+    compiled = (CompiledUpdate(qnet, opt) if should_compile(compile, epochs * per_epoch)
+                else None)
     draws = UpdateDraws(qnet, n=n, epochs=epochs, steps_per_epoch=per_epoch, seed=seed,
                         device=device)
     total, steps = torch.zeros((), device=device), 0
@@ -155,22 +152,15 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
                 for k in range(per_epoch):
                     idx = perm[k * batch_size : (k + 1) * batch_size]
                     noise = draws.step()
-                    opt.zero_grad(set_to_none=True)
+                    loss = None
                     if compiled is not None and len(idx) == batch_size:
-                        try:
-                            loss, grads = compiled(params, noise, obs[idx], actions[idx],
-                                                   y[idx])
-                        except Exception as err:  # no C++ compiler, an unsupported backend
-                            compile_failed(err)
-                            compiled = None
-                        else:
-                            for p, g in zip(params, grads):
-                                p.grad = g
-                    if compiled is None or len(idx) != batch_size:
+                        loss = compiled(noise, obs[idx], actions[idx], y[idx])
+                    if loss is None:  # autograd: compile off or failed, a short minibatch
                         p_all = qnet(obs[idx], noise=True, generator=NoiseFeed(noise))
                         loss = td_loss(y[idx], p_all.gather(1, actions[idx, None]).squeeze(1))
+                        opt.zero_grad(set_to_none=True)
                         loss.backward()
-                    opt.step()
+                        opt.step()
                     total += loss.detach()
                     steps += 1
     finally:
