@@ -117,10 +117,11 @@ def first_layer_spikes(c: Tensor, timesteps: int, neuron: str | IFNeuron) -> tup
         torch.minimum(n.clamp_min_(0.0), t, out=n)
     else:
         n = first_layer_cumulative(c, timesteps, rule)
-    spikes = torch.empty(n.shape, dtype=torch.float32, device=n.device)
+    n = n.to(torch.float32)  # whole numbers up to T: exact
+    spikes = torch.empty_like(n)
     spikes[0] = n[0]
     torch.sub(n[1:], n[:-1], out=spikes[1:])
-    return spikes, n[-1].to(torch.float32)
+    return spikes, n[-1]
 
 
 def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron) -> Tensor:
