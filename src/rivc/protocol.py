@@ -23,7 +23,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from rivc.transitions import FIELD_DTYPES, TRANSITION_FIELDS, Transitions
+from rivc.transitions import FIELD_DTYPES, Transitions
 
 SCHEMA_VERSION = 3
 MAX_FRAME_BYTES = 256 * 2**20
@@ -157,9 +157,12 @@ class Samples(Message, frozen=True, tag="samples"):
     obs: Array
     actions: Array
     rewards: Array
-    next_obs: Array
     terminated: Array
     truncated: Array
+    final_obs: Array
+    """The observation after each episode's last step, ``[episodes, *obs_shape]``; the
+    ``next_obs`` of every other step is the next step's ``obs``, so each frame is sent once
+    and the learner rebuilds ``next_obs`` (:func:`to_transitions`)."""
     policy_s: Annotated[float, Meta(ge=0, le=1e6)] = 0.0
 
 
@@ -249,20 +252,39 @@ def unpack_array(arr: Array, name: str) -> np.ndarray:
     return np.frombuffer(arr.data, dtype=dt).reshape(arr.shape)
 
 
+SAMPLE_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated")
+"""The per-step arrays of a :class:`Samples` message (``final_obs`` is per episode)."""
+
+
+def pack_samples(t: Transitions, lengths: list[int]) -> dict[str, Array]:
+    """The arrays of a :class:`Samples` message for transitions ``t`` of episodes of
+    ``lengths`` steps, episode after episode: the per-step arrays and each episode's final
+    observation."""
+    ends = np.cumsum(np.asarray(lengths, dtype=np.int64)) - 1
+    out = {k: pack_array(np.asarray(getattr(t, k))) for k in SAMPLE_ARRAYS}
+    out["final_obs"] = pack_array(np.asarray(t.next_obs)[ends])
+    return out
+
+
 def to_transitions(msg: Samples, *, obs_shape: tuple[int, ...], obs_dtype: str,
                    n_actions: int, max_transitions: int) -> Transitions:
     """The transitions of a :class:`Samples` message, or :class:`ProtocolError`.
 
     Checks: every array with the task's dtype and shape, the same number of rows, at most
-    ``max_transitions`` rows, finite observations and rewards, actions in ``0..n_actions−1``.
-    Nothing is stored by this function.
+    ``max_transitions`` rows, ``lengths`` (each ≥ 1) summing to the rows with one
+    ``final_obs`` per episode, finite observations and rewards, actions in
+    ``0..n_actions−1``. ``next_obs`` is rebuilt: the next step's ``obs`` within an episode,
+    ``final_obs`` at its last step. Nothing is stored by this function.
     """
     n = math.prod(msg.actions.shape) if len(msg.actions.shape) == 1 else -1
     if n > max_transitions:
         raise ProtocolError("too_many", f"{n} transitions > limit {max_transitions}")
+    if sum(msg.lengths) != n:
+        raise ProtocolError("bad_field", f"lengths sum to {sum(msg.lengths)}, the batch has "
+                                         f"{n} rows")
     want = {name: (FIELD_DTYPES[name].name if name in FIELD_DTYPES else obs_dtype,
-                   (n, *obs_shape) if name in ("obs", "next_obs") else (n,))
-            for name in TRANSITION_FIELDS}
+                   (n, *obs_shape) if name == "obs" else (n,)) for name in SAMPLE_ARRAYS}
+    want["final_obs"] = (obs_dtype, (len(msg.lengths), *obs_shape))
     arrays = {}
     for name, (dtype, shape) in want.items():
         arr = getattr(msg, name)
@@ -270,14 +292,23 @@ def to_transitions(msg: Samples, *, obs_shape: tuple[int, ...], obs_dtype: str,
             raise ProtocolError("bad_shape", f"{name} is {arr.dtype}{list(arr.shape)}, "
                                              f"expected {dtype}{list(shape)}")
         arrays[name] = unpack_array(arr, name)
-    for name in ("obs", "next_obs", "rewards"):
+    for name in ("obs", "final_obs", "rewards"):
         if arrays[name].dtype.kind == "f" and not np.isfinite(arrays[name]).all():
             raise ProtocolError("non_finite", f"{name} holds NaN or infinite values")
     a = arrays["actions"]
     if n and (a.min() < 0 or a.max() >= n_actions):
         raise ProtocolError("bad_action",
                             f"actions must be in 0..{n_actions - 1}, got {a.min()}..{a.max()}")
-    return Transitions(**arrays, policy_version=np.full(n, msg.version, dtype=np.int64))
+    obs = arrays["obs"]
+    next_obs = np.empty_like(obs)
+    if n:
+        next_obs[:-1] = obs[1:]
+        ends = np.cumsum(np.asarray(msg.lengths, dtype=np.int64)) - 1
+        next_obs[ends] = arrays.pop("final_obs")
+    else:
+        arrays.pop("final_obs")
+    return Transitions(**arrays, next_obs=next_obs,
+                       policy_version=np.full(n, msg.version, dtype=np.int64))
 
 
 def is_loopback(endpoint: str) -> bool:

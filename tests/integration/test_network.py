@@ -194,7 +194,7 @@ def ask(sock, frame: bytes):
 
 def bad_samples(session="SESSION", n=2, **arrays):
     base = dict(obs=np.zeros((n, 4), np.float32), actions=np.zeros(n, np.int64),
-                rewards=np.ones(n, np.float32), next_obs=np.zeros((n, 4), np.float32),
+                rewards=np.ones(n, np.float32), final_obs=np.zeros((1, 4), np.float32),
                 terminated=np.zeros(n, bool), truncated=np.eye(n, dtype=bool)[-1])
     base.update(arrays)
     return P.Samples(edge_id="hostile", session=session, version=0, seq=1000, episode_ids=[0],
@@ -277,7 +277,15 @@ def test_an_image_task_over_the_network_equals_the_in_process_run(tmp_path):
     net, local = read_metrics(tmp_path / "net"), read_metrics(tmp_path / "local")
     assert [r["samples"] for r in net] == [r["samples"] for r in local] == [12, 12]
     assert [r["reward_mean"] for r in net] == [r["reward_mean"] for r in local]
-    assert net[-1]["bytes_in"] > 12 * 2 * 3 * 84 * 84  # the frames really went over the wire
+    frame = 3 * 84 * 84
+    # the frames really went over the wire, each once: 12 steps' obs and 2 final observations
+    assert 14 * frame < net[-1]["bytes_in"] < 20 * frame
+    # the replay the learner rebuilt is the in-process one, array for array
+    a = np.load(tmp_path / "net" / "checkpoints" / "iter_0001" / "buffer.npz")
+    b = np.load(tmp_path / "local" / "checkpoints" / "iter_0001" / "buffer.npz")
+    assert sorted(a.files) == sorted(b.files) and "next_obs" in a.files
+    for key in a.files:
+        assert np.array_equal(a[key], b[key]), key
 
 
 def test_each_edge_gets_its_share_up_to_what_it_runs_at_once(tmp_path):

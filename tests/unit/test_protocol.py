@@ -17,7 +17,7 @@ HASH = "ab" * 32
 
 def samples(n=3, **changes):
     arrays = dict(obs=np.zeros((n, 4), np.float32), actions=np.zeros(n, np.int64),
-                  rewards=np.ones(n, np.float32), next_obs=np.ones((n, 4), np.float32),
+                  rewards=np.ones(n, np.float32), final_obs=np.ones((1, 4), np.float32),
                   terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
     arrays.update(changes)
     return P.Samples(edge_id="e1", session="abc", version=4, seq=0, episode_ids=[0],
@@ -203,3 +203,36 @@ def test_endpoints(endpoint, ok):
     else:
         with pytest.raises(ValueError):
             P.check_endpoint(endpoint, bind=False)
+
+
+def test_next_obs_is_rebuilt_from_each_frame_sent_once():
+    """Two episodes of 2 and 1 steps: next_obs is the next step's obs within an episode and
+    the episode's final observation at its end."""
+    obs = np.array([[0, 0, 0, 1], [0, 0, 0, 2], [0, 0, 0, 5]], np.float32)
+    final = np.array([[0, 0, 0, 3], [0, 0, 0, 6]], np.float32)
+    msg = P.Samples(edge_id="e1", session="abc", version=4, seq=0, episode_ids=[0, 1],
+                    returns=[2.0, 1.0], lengths=[2, 1],
+                    **{k: pack_array(v) for k, v in dict(
+                        obs=obs, actions=np.zeros(3, np.int64), rewards=np.ones(3, np.float32),
+                        terminated=np.array([False, True, False]),
+                        truncated=np.array([False, False, True]), final_obs=final).items()})
+    t = to_transitions(msg, **TASK)
+    assert t.next_obs[:, 3].tolist() == [2, 3, 6]
+    assert t.obs[:, 3].tolist() == [1, 2, 5]
+    # and the edge's packing gives back the same message arrays
+    packed = P.pack_samples(t, [2, 1])
+    assert np.array_equal(P.unpack_array(packed["final_obs"], "final_obs"), final)
+
+
+@pytest.mark.parametrize("lengths, final_rows, code", [
+    ([2], 1, "bad_field"),        # lengths sum to 2, three rows
+    ([1, 1, 1], 2, "bad_shape"),  # three episodes, two final observations
+])
+def test_lengths_and_final_obs_must_match_the_rows(lengths, final_rows, code):
+    msg = samples(3, final_obs=np.ones((final_rows, 4), np.float32))
+    msg = P.Samples(**{**{f: getattr(msg, f) for f in msg.__struct_fields__},
+                       "lengths": lengths, "returns": [1.0] * len(lengths),
+                       "episode_ids": list(range(len(lengths)))})
+    with pytest.raises(ProtocolError) as e:
+        to_transitions(msg, **TASK)
+    assert e.value.code == code

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
-import numpy as np
 import torch
 import zmq
 import zmq.auth
@@ -40,7 +39,6 @@ from rivc.runtime.formats import FORMATS, ArtifactError, load_artifact
 from rivc.runtime.geometry import conv_hw
 from rivc.runtime.rollout import run_episodes
 from rivc.runtime.sampler import SoftmaxPolicy
-from rivc.transitions import TRANSITION_FIELDS
 
 
 @dataclass(frozen=True)
@@ -286,8 +284,7 @@ class Edge:
         return P.Samples(edge_id=self.edge_id, session=self.session, version=assign.version,
                          seq=next(self.seq), episode_ids=list(assign.episode_ids),
                          policy_s=self.policy_s, returns=ro.episode_returns,
-                         lengths=ro.episode_lengths,
-                         **{k: P.pack_array(np.asarray(getattr(t, k))) for k in TRANSITION_FIELDS})
+                         lengths=ro.episode_lengths, **P.pack_samples(t, ro.episode_lengths))
 
     def run(self, *, max_episodes: int | None = None, reconnect_s: float = 600.0) -> int:
         """Work until the learner has been silent (or useless) for ``reconnect_s`` seconds, or
