@@ -88,6 +88,17 @@ def _save(fig, path: Path) -> list[str]:
     return out
 
 
+def _color(label: str) -> str:
+    """One colour per method (and variant) in every panel and figure."""
+    from rivc.experiments.suites import METHODS_COMPARED
+
+    import zlib
+
+    order = list(METHODS_COMPARED)
+    i = order.index(label) if label in order else len(order) + zlib.crc32(label.encode()) % 3
+    return f"C{i % 10}"
+
+
 def _curve_band(ax, runs: list[list[dict]], label: str, key: str = "reward_mean") -> None:
     n = min(len(r) for r in runs)
     curves = np.asarray([[row[key] for row in r[:n]] for r in runs], dtype=float)
@@ -95,8 +106,8 @@ def _curve_band(ax, runs: list[list[dict]], label: str, key: str = "reward_mean"
     lo, hi = (np.percentile(curves, 2.5, axis=0), np.percentile(curves, 97.5, axis=0)) if len(
         runs) > 1 else (mean, mean)
     it = np.arange(1, n + 1)
-    ax.plot(it, mean, label=f"{label} (n={len(runs)})")
-    ax.fill_between(it, lo, hi, alpha=0.15)
+    ax.plot(it, mean, label=f"{label} (n={len(runs)})", color=_color(label))
+    ax.fill_between(it, lo, hi, alpha=0.15, color=_color(label))
 
 
 def figure_curves(grid: Grid, presets: list[str], path: Path, groups=None,
