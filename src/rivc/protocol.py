@@ -118,6 +118,9 @@ class Assign(Message, frozen=True, tag="assign"):
     episode_ids: EpisodeIds
     episode_seeds: ResetSeeds
     action_seeds: ActionSeeds
+    artifact: bytes | None = None
+    """The policy itself (its SHA-256 must equal ``policy_hash``), attached to a session's
+    first assignment of a version; otherwise ``get_policy`` fetches it."""
 
 
 class Wait(Message, frozen=True, tag="wait"):

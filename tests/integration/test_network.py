@@ -1,5 +1,6 @@
 """Learner and edges as separate processes over real ZeroMQ sockets on 127.0.0.1."""
 
+import hashlib
 import os
 import signal
 import socket
@@ -323,6 +324,12 @@ def test_each_edge_gets_its_share_up_to_what_it_runs_at_once(tmp_path):
         assert (len(a.episode_ids), len(b.episode_ids)) == (3, 1)
         assert len(set(a.episode_ids) | set(b.episode_ids)) == 4
         assert len(a.episode_seeds) == len(a.action_seeds) == 3
+        # the policy rides along with each session's first assignment of a version, only then
+        for first in (a, b):
+            assert hashlib.sha256(first.artifact).hexdigest() == first.policy_hash
+        again = assignment(narrow, "narrow", s_narrow)
+        assert again.version == b.version and again.artifact is None
+        assert len(set(again.episode_ids) | set(a.episode_ids) | set(b.episode_ids)) == 5
     finally:
         serve.kill()
         serve.wait()

@@ -90,9 +90,9 @@ def _save(fig, path: Path) -> list[str]:
 
 def _color(label: str) -> str:
     """One colour per method (and variant) in every panel and figure."""
-    from rivc.experiments.suites import METHODS_COMPARED
-
     import zlib
+
+    from rivc.experiments.suites import METHODS_COMPARED
 
     order = list(METHODS_COMPARED)
     i = order.index(label) if label in order else len(order) + zlib.crc32(label.encode()) % 3

@@ -67,6 +67,8 @@ class _Session:
     """The policy formats the edge runs (its hello's capabilities)."""
     lockstep: int = 1
     """Episodes the edge runs at once (its hello's capabilities)."""
+    versions: set = field(default_factory=set)
+    """Policy versions whose artifact went out attached to an assignment."""
 
 
 @dataclass
@@ -318,10 +320,15 @@ class NetworkCollector:
             it.assigned[ep] = (s.session, now)
             it.given.setdefault(ep, set()).add(s.edge_id)
             s.held.add(ep)
+        attach = it.version not in s.versions
+        if attach:  # the policy rides along with the first assignment of a version
+            s.versions.add(it.version)
+            self.stats["policy_downloads"] += 1
         return P.Assign(version=it.version, policy_hash=it.digest, beta=it.beta,
                         runtime=it.runtime, episode_ids=eps,
                         episode_seeds=[it.resets[ep] for ep in eps],
-                        action_seeds=[it.action_seeds[ep] for ep in eps])
+                        action_seeds=[it.action_seeds[ep] for ep in eps],
+                        artifact=it.artifact if attach else None)
 
     def _share(self, it: _Iteration, s: _Session) -> int:
         """Episodes in one assignment: the edge's share of the iteration, ``⌈E / edges⌉``

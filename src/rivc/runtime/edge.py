@@ -238,15 +238,18 @@ class Edge:
         self.policy_s = 0.0
         if version not in self.runtimes:
             t0 = time.monotonic()
-            reply = self._request(P.GetPolicy(version=version))
-            self.policy_s = time.monotonic() - t0
-            if not isinstance(reply, P.Policy):
-                return None
-            digest = hashlib.sha256(reply.artifact).hexdigest()
-            if digest != assign.policy_hash or digest != reply.hash:
+            if assign.artifact is not None:  # attached to the assignment
+                artifact, claimed = assign.artifact, assign.policy_hash
+            else:
+                reply = self._request(P.GetPolicy(version=version))
+                if not isinstance(reply, P.Policy):
+                    return None
+                artifact, claimed = reply.artifact, reply.hash
+            digest = hashlib.sha256(artifact).hexdigest()
+            if digest != assign.policy_hash or digest != claimed:
                 raise EdgeError(f"policy v{version}: its SHA-256 does not match the assignment")
             try:
-                runtime = load_artifact(reply.artifact)
+                runtime = load_artifact(artifact)
             except ArtifactError as e:
                 raise EdgeError(f"policy v{version}: {P.clean(e)}") from None
             if self.limits.runtime == "akida" and hasattr(runtime, "device"):
@@ -254,6 +257,7 @@ class Edge:
             check_runtime(runtime, obs_shape=self.spaces.obs_shape,
                           obs_dtype=self.spaces.obs_dtype, n_actions=self.spaces.n_actions,
                           limits=self.limits)
+            self.policy_s = time.monotonic() - t0  # fetch (if not attached), load, check
             self.runtimes = {version: runtime}
         return self.runtimes[version]
 
