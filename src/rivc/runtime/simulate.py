@@ -87,10 +87,13 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
     c64 = c.to(torch.float64)
     t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
         -1, *([1] * c.dim()))
-    if rule.reset == "subtract":
-        n = (torch.ceil(t * c64 + rule.v0) - 1.0) if rule.strict else torch.floor(
-            t * c64 + rule.v0)
-        return torch.minimum(n.clamp_min(0.0), t).to(torch.float32)
+    if rule.reset == "subtract":  # one float64 tensor, updated in place
+        n = torch.mul(t, c64).add_(rule.v0)  # t·c is exact in float64
+        if rule.strict:
+            n.ceil_().sub_(1.0)
+        else:
+            n.floor_()
+        return torch.minimum(n.clamp_min_(0.0), t, out=n).to(torch.float32)
     never = timesteps + 1.0
     m = _first_crossing(c64, 1.0, rule.strict, never)
     if rule.v0 == 0.0:
@@ -102,22 +105,8 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
 
 def first_layer_spikes(c: Tensor, timesteps: int, neuron: str | IFNeuron) -> tuple[Tensor, Tensor]:
     """``(spikes [T, ...], counts [...])`` of layer 1 for a constant current ``c``: the steps
-    of :func:`first_layer_cumulative`, written straight into a float32 buffer (with reset by
-    subtraction, the common case, the cumulative count is one float64 tensor updated in
-    place)."""
-    rule = _rule(neuron)
-    if rule.reset == "subtract":
-        t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
-        -1, *([1] * c.dim()))
-        n = torch.mul(t, c.to(torch.float64)).add_(rule.v0)  # t·c is exact in float64
-        if rule.strict:
-            n.ceil_().sub_(1.0)
-        else:
-            n.floor_()
-        torch.minimum(n.clamp_min_(0.0), t, out=n)
-    else:
-        n = first_layer_cumulative(c, timesteps, rule)
-    n = n.to(torch.float32)  # whole numbers up to T: exact
+    of :func:`first_layer_cumulative`, subtracted straight into a float32 buffer."""
+    n = first_layer_cumulative(c, timesteps, neuron)  # whole numbers up to T, float32
     spikes = torch.empty_like(n)
     spikes[0] = n[0]
     torch.sub(n[1:], n[:-1], out=spikes[1:])
