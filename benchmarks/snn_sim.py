@@ -6,7 +6,11 @@ and the same inputs:
 - ``v0.2``: rivc 0.2's simulator (kept below as the baseline): layer 1's closed form as
   several [T, N, ...] float64 tensors then ``diff``; derived weights recomputed every call;
   five operations per IF step;
-- ``rivc``: :func:`rivc.runtime.simulate.simulate`;
+- ``rivc eager``: :func:`rivc.runtime.simulate.simulate` with ``compile`` off (the neuron
+  dynamics as a few tensor operations per step);
+- ``rivc``: the same with ``compile`` on: layer 1 and each IF layer one compiled pass
+  (:mod:`rivc.runtime.kernels`), what a process runs after its first
+  ``kernels.AUTO_MIN_CALLS`` calls;
 - ``floor``: the least dense work an exact simulation needs, "hoisted": layer 1's product once,
   every hidden layer's product on the T-folded batch, the output on the counts — no neuron
   dynamics at all (the spike trains fed to it are the simulator's own);
@@ -39,6 +43,7 @@ import torch
 
 from rivc.learn.convert import convert
 from rivc.learn.nets import cnn, mlp
+from rivc.runtime import kernels
 from rivc.runtime.inputs import prepare_input
 from rivc.runtime.neuron import get_neuron
 from rivc.runtime.simulate import _apply, _hidden_dtype, simulate
@@ -233,11 +238,24 @@ def main() -> None:
                        args.rounds)
 
 
+def _simulate_with(setting, snn, obs):
+    kernels.set_compile(setting)
+    try:
+        return simulate(snn, obs)
+    finally:
+        kernels.set_compile("auto")
+
+
 def bench_case(title, snn, obs, found, rounds) -> None:
-    ref = simulate(snn, obs)
+    ref = _simulate_with("off", snn, obs)
     assert torch.equal(v02(snn, obs), ref.p), "v0.2 and rivc differ"
+    fast = _simulate_with("on", snn, obs)
+    assert torch.equal(fast.p, ref.p) and all(
+        torch.equal(a, b) for a, b in zip(fast.counts, ref.counts)), "compiled rivc differs"
     trains = spike_trains(snn, obs)
-    fns = {"v0.2": lambda: v02(snn, obs), "rivc": lambda: simulate(snn, obs),
+    fns = {"v0.2": lambda: v02(snn, obs),
+           "rivc eager": lambda: _simulate_with("off", snn, obs),
+           "rivc": lambda: _simulate_with("on", snn, obs),
            "floor": lambda: floor_fn(snn, obs, trains)}
     for name, (make, step) in found.items():
         counts = _run_peer(snn, obs, make, step)

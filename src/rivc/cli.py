@@ -90,6 +90,8 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
 
 
 def _build_edge(p: argparse.ArgumentParser) -> None:
+    from rivc.runtime.kernels import AUTO_MIN_CALLS, COMPILE_CHOICES
+
     p.add_argument("--connect", default="tcp://127.0.0.1:5555",
                    help="the learner's endpoint [default: tcp://127.0.0.1:5555]")
     add_options(p, TaskConfig, title="task (must match the learner's)")
@@ -114,6 +116,10 @@ def _build_edge(p: argparse.ArgumentParser) -> None:
                    help="copies of the task that run an assignment's episodes in lockstep "
                         "(one batched SNN call a step) [default: 16; 1 for a task with "
                         "hardware, e.g. PanTiltRobot-v0]")
+    p.add_argument("--compile", choices=COMPILE_CHOICES, default="auto",
+                   help="compile the SNN simulation's neuron dynamics with torch.compile "
+                        f"(the same spikes): auto = after {AUTO_MIN_CALLS} calls "
+                        "[default: auto]")
     p.add_argument("--runtime", choices=("sim", "akida"), default="sim",
                    help="sim: rivc's SNN simulator; akida: the Akida engine runs the learner's "
                         "Akida models (on a board when akida.devices() lists one, else in "
@@ -228,10 +234,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 def _cmd_edge(args: argparse.Namespace) -> int:
     from rivc.protocol import check_endpoint
+    from rivc.runtime import kernels
     from rivc.runtime.edge import Edge, EdgeError, RuntimeLimits
 
     task = TaskConfig(**given(args, TaskConfig))
     check_endpoint(args.connect, bind=False)
+    kernels.set_compile(args.compile)
     if args.runtime == "akida":
         from rivc.extras import require
 

@@ -15,12 +15,13 @@ import dataclasses
 from dataclasses import dataclass, field, fields
 
 from rivc.learn.chips import PROFILES, default_timesteps, get_profile
-from rivc.learn.fused import AUTO_MIN_STEPS, COMPILE_CHOICES
+from rivc.learn.fused import AUTO_MIN_STEPS
 from rivc.learn.methods import METHODS as _METHODS
 from rivc.learn.methods import get_method
 from rivc.learn.nets import parse_convs
 from rivc.learn.quant import FLOAT_BITS
 from rivc.learn.rstdp import RSTDPConfig
+from rivc.runtime.kernels import AUTO_MIN_CALLS, COMPILE_CHOICES
 from rivc.runtime.neuron import NEURONS
 from rivc.task import TaskConfig, check_task, setting
 
@@ -82,10 +83,11 @@ class TrainConfig(TaskConfig):
     device: str = _f("cpu", "torch device of the learner (cpu, cuda, cuda:N, mps)")
     threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice",
                              lo=1, hi=1024)
-    compile: str = _f("auto", f"compile the update step with torch.compile, one of "
-                              f"{COMPILE_CHOICES}: auto = for updates of at least "
-                              f"{AUTO_MIN_STEPS} gradient steps; the same θf either way "
-                              "(docs/performance.md)")
+    compile: str = _f("auto", f"compile the update step and the in-process SNN simulation "
+                              f"with torch.compile, one of {COMPILE_CHOICES}: auto = updates "
+                              f"of at least {AUTO_MIN_STEPS} gradient steps, and the "
+                              f"simulation after {AUTO_MIN_CALLS} calls; the same numbers "
+                              "either way (docs/performance.md)")
     rstdp: RSTDPConfig = field(default_factory=RSTDPConfig,
                                metadata={"help": "R-STDP hyperparameters (method r-stdp)"})
 
@@ -292,12 +294,14 @@ PRESETS: dict[str, dict] = {
                                      convs=AKIDA_CONVS, reward_scale=1 / 42),
     "pan-tilt-akida-paper": dict(env="PanTilt-v0", horizon=30, iterations=30, profile="akd1000",
                                  convs=AKIDA_CONVS, reward_scale=1 / 42),
-    # For tests: a few seconds.
-    "tiny": dict(hidden=(32, 32), epochs=2, iterations=2, episodes=2, horizon=20),
+    # For tests: a few seconds (nothing compiled: a compile would cost more than it saves).
+    "tiny": dict(hidden=(32, 32), epochs=2, iterations=2, episodes=2, horizon=20, compile="off"),
     "tiny-visual-servo": dict(env="VisualServo-v0", horizon=8, convs=("4x8s4",), hidden=(16,),
-                              epochs=1, iterations=2, episodes=2, reward_scale=1 / 42),
+                              epochs=1, iterations=2, episodes=2, reward_scale=1 / 42,
+                              compile="off"),
     "tiny-pan-tilt": dict(env="PanTilt-v0", horizon=8, convs=("4x8s4",), hidden=(16,),
-                          epochs=1, iterations=2, episodes=2, reward_scale=1 / 42),
+                          epochs=1, iterations=2, episodes=2, reward_scale=1 / 42,
+                          compile="off"),
 }
 
 

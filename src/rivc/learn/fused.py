@@ -38,19 +38,18 @@ from torch import Tensor
 
 from rivc.learn.nets import QNet
 from rivc.learn.quant import FLOAT_BITS, QConv2d, grid_steps
+from rivc.runtime.kernels import check_setting
 
-COMPILE_CHOICES = ("auto", "on", "off")
-"""``compile`` setting of the update step: ``auto`` compiles updates of at least
-:data:`AUTO_MIN_STEPS` gradient steps (a compile costs a few seconds the first time a process
-meets a network shape), ``on`` always, ``off`` never."""
+# ``compile`` setting of the update step: ``auto`` compiles updates of at least
+# AUTO_MIN_STEPS gradient steps (a compile costs a few seconds the first time a process meets
+# a network shape), ``on`` always, ``off`` never. The choices are the SNN simulation's too.
 
 AUTO_MIN_STEPS = 500
 
 
 def should_compile(setting: str, steps: int) -> bool:
     """Whether an update of ``steps`` gradient steps runs compiled under ``setting``."""
-    if setting not in COMPILE_CHOICES:
-        raise ValueError(f"compile must be one of {COMPILE_CHOICES}, got {setting!r}")
+    check_setting(setting)
     return setting == "on" or (setting == "auto" and steps >= AUTO_MIN_STEPS)
 
 

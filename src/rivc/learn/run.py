@@ -31,6 +31,7 @@ from rivc.learn.buffer import ReplayBuffer
 from rivc.learn.config import TrainConfig, resolve
 from rivc.learn.learners import Learner, check_buildable, make_learner
 from rivc.learn.loop import ProgressFn, format_row, run_iteration
+from rivc.runtime import kernels
 from rivc.runtime.collector import LocalCollector
 
 CONFIG, METRICS, CURVE, POLICY, CKPTS = (
@@ -304,6 +305,8 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
         torch.set_num_threads(cfg.threads)
     collector = collector or _collector_for(cfg)
     board = TensorBoard(run_dir)
+    simulation_setting = kernels.get_compile()
+    kernels.set_compile(cfg.compile)  # the in-process SNN simulation, for this run
     try:
         learner = make_learner(cfg, spaces=collector.spaces())
         rows = read_metrics(run_dir)
@@ -328,6 +331,7 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             plot_learning_curve(rows, run_dir / CURVE, title=f"{cfg.env} — {cfg.method}")
             progress(format_row(row, cfg.iterations))
     finally:
+        kernels.set_compile(simulation_setting)
         collector.close()
         board.close()
     return run_dir

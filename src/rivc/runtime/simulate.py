@@ -23,6 +23,9 @@ How it is computed, and why it is exact:
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
 - The output layer is linear in the spikes, so it is applied once to the spike counts.
+- Once a process has simulated enough batches, layer 1 (reset by subtraction) and each IF
+  layer run as one compiled pass over all T steps (:mod:`rivc.runtime.kernels`), with the
+  same numbers; ``kernels.set_compile("off")`` keeps everything eager.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rivc.runtime import kernels
 from rivc.runtime.geometry import conv_hw
 from rivc.runtime.inputs import prepare_input
 from rivc.runtime.neuron import IFNeuron, get_neuron
@@ -199,16 +203,27 @@ def _simulate(snn: SNN, obs: Tensor) -> SimResult:
                       bounds=snn.input_bounds, levels=snn.input_levels)
     T = snn.timesteps
     d = snn.derived
+    fast = kernels.use_compiled(T)  # the same numbers, one pass per layer (kernels.py)
     c = _apply(snn.layers[0], x, d.first)
-    spikes, count = first_layer_spikes(c, T, rule)
+    first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict)
+             if fast and rule.reset == "subtract" else None)
+    spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count]
     batch = x.shape[0]
-    for layer, w in zip(snn.layers[1:-1], d.hidden):
+    hidden = list(zip(snn.layers[1:-1], d.hidden))
+    for i, (layer, w) in enumerate(hidden):
         flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
         current = _apply(layer, flat, w)
         current = current.reshape(T, batch, *current.shape[1:])
-        spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
-        counts.append(spikes.sum(0))
+        done = (kernels.compiled_if(current, float(layer.grid), rule.v0, rule.strict,
+                                    rule.reset == "subtract", trains=i < len(hidden) - 1)
+                if fast else None)
+        if done is not None:
+            spikes, count = done
+        else:
+            spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
+            count = spikes.sum(0)
+        counts.append(count)
     out = snn.layers[-1]
     total = _apply(out, counts[-1].to(torch.float64), d.out)
     p = (snn.sigma / out.grid) * total / T

@@ -1,0 +1,204 @@
+"""Compiled kernels of the SNN simulation's neuron dynamics (docs/performance.md).
+
+The eager simulator (:mod:`rivc.runtime.simulate`) runs each hidden layer's membrane update as
+three tensor operations per timestep, and layer 1's closed form as a few passes over
+``[T, N, ...]`` float64 values. Here each of the two is one function over all T steps
+(the loop unrolled), compiled by ``torch.compile`` into one pass over the layer: every neuron's
+membrane stays in a register for the T steps, and the spike counts are summed on the way
+(the last hidden layer's spike trains are not even written, only its counts).
+
+The numbers are the eager simulator's, bit for bit, whatever the compiler fuses or
+reorders: every value is a whole number (or a half-integer) computed exactly — ``t·c`` of a
+float32 ``c`` and ``t ≤ T`` is exact in float64, so ``t·c + v0`` rounds once with or without
+a fused multiply-add; ``v ± I`` and ``v − s·ϑ`` with ``s ∈ {0, 1}`` are exact in the dtype
+the simulator chose for the layer; counts are sums of at most T ones. ``tests/unit/
+test_sim_kernels.py`` checks it on both neuron rules, at ties, in float32 and float64.
+
+``compile`` setting (:data:`COMPILE_CHOICES`, :func:`set_compile`): ``auto`` (the default)
+compiles once a process has simulated :data:`AUTO_MIN_CALLS` batches (a compile costs a few
+seconds the first time a process meets a rule and T; a collection run makes thousands of
+calls), ``on`` from the first call, ``off`` never. T above :data:`MAX_UNROLL` stays eager
+(the unrolled loop would be too long to compile). A compile that fails (no C++ compiler,
+for instance) warns once and the process goes on eagerly.
+"""
+
+from __future__ import annotations
+
+import threading
+import types
+import warnings
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+COMPILE_CHOICES = ("auto", "on", "off")
+"""``compile`` settings shared by the update step (:mod:`rivc.learn.fused`) and the SNN
+simulation: ``auto``, ``on`` or ``off``."""
+
+AUTO_MIN_CALLS = 200
+"""``auto`` compiles the simulation after this many calls in a process."""
+
+MAX_UNROLL = 63
+"""The longest T the kernels unroll (6-bit activations); longer ones run eagerly."""
+
+PARALLEL_MIN = 2**16
+"""Layers of at least this many neurons (× observations) get their own compiled kernels:
+inductor decides whether a kernel of a dynamic size runs on several threads from the size it
+first sees, so small and large batches are compiled apart."""
+
+FIRST_MIN = 4096
+"""Layer 1 runs compiled from this many currents (neurons × observations) up."""
+
+_state = {"setting": "auto", "calls": 0, "failed": False}
+_lock = threading.Lock()
+_compiled: dict[tuple, Callable] = {}
+
+
+def check_setting(setting: str) -> str:
+    """``setting`` if it is one of :data:`COMPILE_CHOICES`; a ``ValueError`` otherwise."""
+    if setting not in COMPILE_CHOICES:
+        raise ValueError(f"compile must be one of {COMPILE_CHOICES}, got {setting!r}")
+    return setting
+
+
+def set_compile(setting: str) -> None:
+    """Set this process's ``compile`` setting for the SNN simulation."""
+    _state["setting"] = check_setting(setting)
+
+
+def get_compile() -> str:
+    """This process's ``compile`` setting for the SNN simulation."""
+    return str(_state["setting"])
+
+
+def use_compiled(timesteps: int) -> bool:
+    """Whether this call of the simulation runs the compiled kernels (counts the call)."""
+    _state["calls"] += 1
+    setting = _state["setting"]
+    if _state["failed"] or setting == "off" or timesteps > MAX_UNROLL:
+        return False
+    return setting == "on" or _state["calls"] > AUTO_MIN_CALLS
+
+
+def warn_failed(what: str, err: Exception) -> None:
+    """Warn that compiling ``what`` failed and that the eager code (same numbers) runs."""
+    first = str(err).splitlines()[0] if str(err) else ""
+    warnings.warn(f"torch.compile of {what} failed ({type(err).__name__}: {first}); using the "
+                  "eager code (same numbers, slower). Set compile='off' to skip the attempt.",
+                  RuntimeWarning, stacklevel=3)
+
+
+# ------------------------------------------------------------------------------ the kernels
+
+
+def first_layer_steps(c: Tensor, v0: Tensor, timesteps: int, strict: bool
+                      ) -> tuple[Tensor, Tensor]:
+    """Layer 1 with reset by subtraction (ϑ = 1) for constant currents ``c[M]`` (float32):
+    ``(spikes [T, M], counts [M])`` in float32, from ``N(t) = clip(⌊t·c + v0⌋, 0, t)``
+    (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``) in float64, ``s(t) = N(t) − N(t−1)``;
+    ``v0`` a float64 scalar tensor."""
+    c64 = c.to(torch.float64)
+    prev = torch.zeros_like(c64)
+    steps = []
+    for t in range(1, timesteps + 1):
+        n = c64 * float(t) + v0
+        n = torch.ceil(n) - 1.0 if strict else torch.floor(n)
+        n = torch.clamp(n, min=0.0, max=float(t))
+        steps.append((n - prev).to(torch.float32))
+        prev = n
+    return torch.stack(steps), prev.to(torch.float32)
+
+
+def if_steps(current: Tensor, threshold: Tensor, start: Tensor, strict: bool, subtract: bool,
+             trains: bool) -> tuple[Tensor | None, Tensor]:
+    """IF neurons driven by ``current[T, M]``: ``(spikes [T, M] float32 or None when not
+    ``trains``, counts [M] float32)``; the recurrence of :func:`rivc.runtime.simulate.if_layer`
+    with ``threshold`` ϑ and ``start`` v0·ϑ as scalar tensors of the current's dtype."""
+    v = torch.zeros_like(current[0]) + start
+    count = torch.zeros(current.shape[1:], dtype=torch.float32, device=current.device)
+    steps = []
+    for t in range(current.shape[0]):
+        v = v + current[t]
+        s = (v > threshold) if strict else (v >= threshold)
+        s = s.to(current.dtype)
+        v = v - s * threshold if subtract else v * (1.0 - s)
+        s32 = s.to(torch.float32)
+        count = count + s32
+        if trains:
+            steps.append(s32)
+    return (torch.stack(steps) if trains else None), count
+
+
+_scalars: dict[tuple, Tensor] = {}
+
+
+def _scalar(value: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``value`` as a 0-d tensor, made once per value, dtype and device."""
+    key = (value, dtype, device)
+    if key not in _scalars:
+        _scalars[key] = torch.tensor(value, dtype=dtype, device=device)
+    return _scalars[key]
+
+
+def _kernel(fn: Callable, key: tuple) -> Callable:
+    """``fn`` compiled for one ``key`` of its constant arguments. Each key gets a copy of
+    ``fn`` with its own code object, hence its own compile cache: the constants never change
+    under it, so they stay Python constants (a float that changed between calls of one
+    compiled function would become a symbolic input), and the cache never nears dynamo's
+    recompile limit."""
+    if key not in _compiled:
+        copy = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__)
+        large = key[3]  # threads for a large layer, whatever size the first call has
+        _compiled[key] = torch.compile(copy, fullgraph=True,
+                                       options={"cpp.min_chunk_size": 1} if large else None)
+    return _compiled[key]
+
+
+def _call(fn: Callable, flat: Tensor, scalars: tuple[Tensor, ...], *consts):
+    """``fn(flat, *scalars, *consts)`` compiled, the last dimension of ``flat`` dynamic (one
+    kernel for every batch size); ``None`` after a failed compile (warned once), for the
+    caller's eager code. Numbers go in as scalar tensors (``scalars``): a Python float
+    argument becomes a symbolic input, and torch 2.13's FX graph cache then hands one
+    compiled graph out for another float value (wrong spikes; seen with ϑ = 3 then 255)."""
+    torch._dynamo.maybe_mark_dynamic(flat, flat.dim() - 1)
+    large = flat.shape[-1] >= PARALLEL_MIN
+    try:
+        with _lock:
+            return _kernel(fn, (fn.__name__, flat.dtype, flat.device.type, large, *consts))(
+                flat, *scalars, *consts)
+    except Exception as err:  # noqa: BLE001 - any compiler failure falls back to eager
+        if not _state["failed"]:
+            _state["failed"] = True
+            warn_failed("the SNN simulation", err)
+        return None
+
+
+def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
+                         ) -> tuple[Tensor, Tensor] | None:
+    """:func:`first_layer_steps` compiled, on ``c`` of any shape: ``(spikes [T, *c.shape],
+    counts [*c.shape])``; ``None`` if the compile failed, or for fewer than
+    :data:`FIRST_MIN` currents (the eager closed form is a handful of calls, cheaper than a
+    compiled call's entry)."""
+    if c.numel() < FIRST_MIN:
+        return None
+    out = _call(first_layer_steps, c.reshape(-1), (_scalar(v0, torch.float64, c.device),),
+                timesteps, strict)
+    if out is None:
+        return None
+    spikes, counts = out
+    return spikes.reshape(timesteps, *c.shape), counts.reshape(c.shape)
+
+
+def compiled_if(current: Tensor, threshold: float, v0: float, strict: bool, subtract: bool,
+                trains: bool) -> tuple[Tensor | None, Tensor] | None:
+    """:func:`if_steps` compiled, on ``current[T, ...]`` of any shape; ``None`` if the compile
+    failed."""
+    T, shape = current.shape[0], current.shape[1:]
+    scalars = (_scalar(threshold, current.dtype, current.device),
+               _scalar(threshold * v0, current.dtype, current.device))
+    out = _call(if_steps, current.reshape(T, -1), scalars, strict, subtract, trains)
+    if out is None:
+        return None
+    spikes, counts = out
+    return (None if spikes is None else spikes.reshape(T, *shape)), counts.reshape(shape)

@@ -1,0 +1,159 @@
+"""The compiled neuron dynamics (rivc.runtime.kernels) give the eager simulator's spikes bit
+for bit: on both rules and a strict rule with subtraction, at ties, in float32 and float64,
+small and large layers; and a whole simulation, compiled or not, is the same."""
+
+import importlib
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from rivc.learn.convert import convert
+from rivc.learn.nets import cnn, mlp
+from rivc.runtime import kernels
+from rivc.runtime.neuron import IFNeuron, get_neuron
+
+S = importlib.import_module("rivc.runtime.simulate")
+
+RULES = [get_neuron("rate-exact"), get_neuron("paper"),
+         IFNeuron("strict-subtract", strict=True, reset="subtract", v0=0.25)]
+
+
+@pytest.fixture
+def compile_on():
+    kernels.set_compile("on")
+    yield
+    kernels.set_compile("auto")
+
+
+# each case compiles its own kernels (a few seconds): every rule once, then the other dtype,
+# a large (threaded) layer and a batch of one
+CASES = [(rule, torch.float32, (2, 3, 4, 4)) for rule in RULES] + [
+    (RULES[0], torch.float64, (7, 5)), (RULES[1], torch.float32, (kernels.PARALLEL_MIN + 3,)),
+    (RULES[0], torch.float32, (1,))]
+
+
+@pytest.mark.parametrize("rule,dtype,shape", CASES,
+                         ids=lambda v: getattr(v, "name", str(v).replace("torch.", "")))
+def test_if_kernel_equals_the_eager_loop_at_ties(rule, dtype, shape):
+    g = torch.Generator().manual_seed(sum(shape))
+    T, threshold = 15, 15.0
+    # whole-number currents in threshold units: the membrane lands exactly on ϑ often
+    current = torch.randint(-6, 12, (T, *shape), generator=g).to(dtype)
+    want = S.if_layer(current, threshold, rule).to(torch.float32)
+    assert (want.sum() > 0) and (want.sum() < want.numel())  # neither silent nor saturated
+    for trains in (True, False):
+        spikes, counts = kernels.compiled_if(current, threshold, rule.v0, rule.strict,
+                                             rule.reset == "subtract", trains)
+        assert torch.equal(counts, want.sum(0))
+        assert (spikes is None) if not trains else torch.equal(spikes, want)
+
+
+@pytest.mark.parametrize("threshold", [3.0, 255.0])
+def test_if_kernel_for_several_thresholds_in_one_process(threshold):
+    """Each threshold is its own kernel (a float argument of one compiled function would be
+    made symbolic, and torch 2.13's graph cache then mixes values up)."""
+    rule = get_neuron("rate-exact")
+    current = torch.randint(-3, 5, (15, 9), generator=torch.Generator().manual_seed(1))
+    current = current.float() * (threshold / 4)
+    want = S.if_layer(current, threshold, rule)
+    spikes, _ = kernels.compiled_if(current, threshold, rule.v0, rule.strict, True, True)
+    assert torch.equal(spikes, want)
+
+
+@pytest.mark.parametrize("rule,timesteps", [(RULES[0], 15), (RULES[2], 3)],
+                         ids=["rate-exact-15", "strict-subtract-3"])
+def test_first_layer_kernel_equals_the_closed_form_at_ties(rule, timesteps):
+    g = torch.Generator().manual_seed(timesteps)
+    n = 5 * (kernels.FIRST_MIN // 5 + 2)
+    # currents on a 1/64 grid put t·c + v0 exactly on whole numbers; the rest are random
+    c = torch.cat([torch.randint(-8, 72, (n // 2,), generator=g) / 64.0,
+                   torch.rand(n - n // 2, generator=g) * 1.3 - 0.1]).float().reshape(-1, 5)
+    spikes, counts = kernels.compiled_first_layer(c, timesteps, rule.v0, rule.strict)
+    want_spikes, want_counts = S.first_layer_spikes(c, timesteps, rule)
+    assert torch.equal(spikes, want_spikes) and torch.equal(counts, want_counts)
+    assert kernels.compiled_first_layer(c[:2], timesteps, rule.v0, rule.strict) is None
+
+
+def _same(a, b):
+    return torch.equal(a.p, b.p) and all(torch.equal(x, y) for x, y in zip(a.counts, b.counts))
+
+
+@pytest.mark.parametrize("neuron", ["rate-exact", "paper"])
+def test_compiled_simulation_is_the_eager_one(neuron, compile_on):
+    torch.manual_seed(0)
+    nets = [(mlp(4, (64, 48, 32), 2, bits=4), torch.randn(600, 4) * 0.6),
+            (mlp(3, (40,), 3, bits=3), torch.randn(1, 3)),
+            (cnn((3, 20, 20), 4, bits=4, convs=((4, 5, 2, 1), (8, 3, 1, 0)), hidden=(32,),
+                 input_scale=1 / 255),
+             torch.randint(0, 256, (9, 3, 20, 20)).to(torch.uint8))]
+    for net, obs in nets:
+        snn = convert(net, neuron=neuron)
+        kernels.set_compile("off")
+        eager = S.simulate(snn, obs)
+        kernels.set_compile("on")
+        assert _same(S.simulate(snn, obs), eager)
+
+
+def test_compile_setting_and_auto():
+    with pytest.raises(ValueError, match="compile must be one of .* got 'fast'"):
+        kernels.set_compile("fast")
+    try:
+        kernels.set_compile("off")
+        assert not kernels.use_compiled(15)
+        kernels.set_compile("on")
+        assert kernels.use_compiled(15) and not kernels.use_compiled(kernels.MAX_UNROLL + 1)
+        kernels.set_compile("auto")
+        kernels._state["calls"] = 0
+        assert not any(kernels.use_compiled(15) for _ in range(kernels.AUTO_MIN_CALLS))
+        assert kernels.use_compiled(15)
+    finally:
+        kernels.set_compile("auto")
+
+
+def test_without_a_compiler_the_eager_simulation_runs_with_one_warning(tmp_path):
+    code = """
+import warnings, torch
+from rivc.learn.convert import convert
+from rivc.learn.nets import mlp
+from rivc.runtime import kernels, simulate
+torch.manual_seed(0)
+snn, obs = convert(mlp(4, (300, 30), 2, bits=4)), torch.randn(50, 4)
+kernels.set_compile("off")
+want = simulate(snn, obs).p
+kernels.set_compile("on")
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    got = [simulate(snn, obs).p for _ in range(3)]
+print(all(torch.equal(g, want) for g in got),
+      sum("SNN simulation failed" in str(x.message) for x in w))
+"""
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["True", "1"], (r.stdout, r.stderr[-2000:])
+
+
+def test_a_run_compiled_is_the_run_eager(tmp_path):
+    """A short CartPole run with everything compiled (update step and simulation) writes the
+    same metrics and the same policy as with nothing compiled."""
+    from rivc.learn.config import preset
+    from rivc.learn.run import POLICY, read_metrics, train
+    from rivc.runtime.formats import load_policy_file
+
+    out = {}
+    for setting in ("off", "on"):
+        cfg = preset("tiny", compile=setting, iterations=3, episodes=4, horizon=40)
+        run = train(cfg, tmp_path / setting, progress=lambda s: None)
+        rows = read_metrics(run)
+        tensors, spec = load_policy_file(run / POLICY).to_parts()
+        out[setting] = ([(r["reward_mean"], r["loss"], r["agreement"]) for r in rows],
+                        tensors, spec)
+    assert kernels.get_compile() == "auto"  # the run's setting does not outlive it
+    assert out["on"][0] == out["off"][0] and out["on"][2] == out["off"][2]
+    assert out["on"][1].keys() == out["off"][1].keys()
+    assert all(torch.equal(out["on"][1][k], out["off"][1][k]) for k in out["on"][1])
