@@ -90,7 +90,7 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
 
 
 def _build_edge(p: argparse.ArgumentParser) -> None:
-    from rivc.runtime.kernels import AUTO_MIN_CALLS, COMPILE_CHOICES
+    from rivc.runtime.kernels import AUTO_MIN_SECONDS, COMPILE_CHOICES
 
     p.add_argument("--connect", default="tcp://127.0.0.1:5555",
                    help="the learner's endpoint [default: tcp://127.0.0.1:5555]")
@@ -118,7 +118,7 @@ def _build_edge(p: argparse.ArgumentParser) -> None:
                         "hardware, e.g. PanTiltRobot-v0]")
     p.add_argument("--compile", choices=COMPILE_CHOICES, default="auto",
                    help="compile the SNN simulation's neuron dynamics with torch.compile "
-                        f"(the same spikes): auto = after {AUTO_MIN_CALLS} calls "
+                        f"(the same spikes): auto = after {AUTO_MIN_SECONDS:g} s of simulation "
                         "[default: auto]")
     p.add_argument("--runtime", choices=("sim", "akida"), default="sim",
                    help="sim: rivc's SNN simulator; akida: the Akida engine runs the learner's "

@@ -106,9 +106,17 @@ def test_compile_setting_and_auto():
         kernels.set_compile("on")
         assert kernels.use_compiled(15) and not kernels.use_compiled(kernels.MAX_UNROLL + 1)
         kernels.set_compile("auto")
-        kernels._state["calls"] = 0
-        assert not any(kernels.use_compiled(15) for _ in range(kernels.AUTO_MIN_CALLS))
-        assert kernels.use_compiled(15)
+        spent = kernels._state["eager_s"]
+        kernels._state["eager_s"] = 0.0
+        kernels.spent_eagerly(kernels.AUTO_MIN_SECONDS - 0.5)
+        assert not kernels.use_compiled(15)
+        kernels.spent_eagerly(0.5)
+        assert kernels.use_compiled(15) and not kernels.use_compiled(kernels.MAX_UNROLL + 1)
+        kernels._state["eager_s"] = 0.0
+        snn = convert(mlp(4, (16,), 2, bits=4))
+        S.simulate(snn, torch.randn(3, 4))  # eager under auto: its time is counted
+        assert 0.0 < kernels._state["eager_s"] < kernels.AUTO_MIN_SECONDS
+        kernels._state["eager_s"] = spent
     finally:
         kernels.set_compile("auto")
 

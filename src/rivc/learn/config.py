@@ -21,7 +21,7 @@ from rivc.learn.methods import get_method
 from rivc.learn.nets import parse_convs
 from rivc.learn.quant import FLOAT_BITS
 from rivc.learn.rstdp import RSTDPConfig
-from rivc.runtime.kernels import AUTO_MIN_CALLS, COMPILE_CHOICES
+from rivc.runtime.kernels import AUTO_MIN_SECONDS, COMPILE_CHOICES
 from rivc.runtime.neuron import NEURONS
 from rivc.task import TaskConfig, check_task, setting
 
@@ -86,7 +86,7 @@ class TrainConfig(TaskConfig):
     compile: str = _f("auto", f"compile the update step and the in-process SNN simulation "
                               f"with torch.compile, one of {COMPILE_CHOICES}: auto = updates "
                               f"of at least {AUTO_MIN_STEPS} gradient steps, and the "
-                              f"simulation after {AUTO_MIN_CALLS} calls; the same numbers "
+                              f"simulation after {AUTO_MIN_SECONDS:g} s of it; the same numbers "
                               "either way (docs/performance.md)")
     rstdp: RSTDPConfig = field(default_factory=RSTDPConfig,
                                metadata={"help": "R-STDP hyperparameters (method r-stdp)"})

@@ -15,9 +15,10 @@ the simulator chose for the layer; counts are sums of at most T ones. ``tests/un
 test_sim_kernels.py`` checks it on both neuron rules, at ties, in float32 and float64.
 
 ``compile`` setting (:data:`COMPILE_CHOICES`, :func:`set_compile`): ``auto`` (the default)
-compiles once a process has simulated :data:`AUTO_MIN_CALLS` batches (a compile costs a few
-seconds the first time a process meets a rule and T; a collection run makes thousands of
-calls), ``on`` from the first call, ``off`` never. T above :data:`MAX_UNROLL` stays eager
+compiles once a process has spent :data:`AUTO_MIN_SECONDS` in the eager simulation (a
+compile costs a few seconds each time a process meets a new rule, T or layer size class, so
+short runs such as ``cartpole-quick`` never pay for it and long ones soon do), ``on`` from
+the first call, ``off`` never. T above :data:`MAX_UNROLL` stays eager
 (the unrolled loop would be too long to compile). A compile that fails (no C++ compiler,
 for instance) warns once and the process goes on eagerly.
 """
@@ -36,8 +37,8 @@ COMPILE_CHOICES = ("auto", "on", "off")
 """``compile`` settings shared by the update step (:mod:`rivc.learn.fused`) and the SNN
 simulation: ``auto``, ``on`` or ``off``."""
 
-AUTO_MIN_CALLS = 200
-"""``auto`` compiles the simulation after this many calls in a process."""
+AUTO_MIN_SECONDS = 30.0
+"""``auto`` compiles the simulation once a process has spent this long in it eagerly."""
 
 MAX_UNROLL = 63
 """The longest T the kernels unroll (6-bit activations); longer ones run eagerly."""
@@ -50,7 +51,7 @@ first sees, so small and large batches are compiled apart."""
 FIRST_MIN = 4096
 """Layer 1 runs compiled from this many currents (neurons × observations) up."""
 
-_state = {"setting": "auto", "calls": 0, "failed": False}
+_state = {"setting": "auto", "eager_s": 0.0, "failed": False}
 _lock = threading.Lock()
 _compiled: dict[tuple, Callable] = {}
 
@@ -73,12 +74,16 @@ def get_compile() -> str:
 
 
 def use_compiled(timesteps: int) -> bool:
-    """Whether this call of the simulation runs the compiled kernels (counts the call)."""
-    _state["calls"] += 1
+    """Whether this call of the simulation runs the compiled kernels."""
     setting = _state["setting"]
     if _state["failed"] or setting == "off" or timesteps > MAX_UNROLL:
         return False
-    return setting == "on" or _state["calls"] > AUTO_MIN_CALLS
+    return setting == "on" or _state["eager_s"] >= AUTO_MIN_SECONDS
+
+
+def spent_eagerly(seconds: float) -> None:
+    """Count ``seconds`` of eager simulation towards ``auto``'s :data:`AUTO_MIN_SECONDS`."""
+    _state["eager_s"] += seconds
 
 
 def warn_failed(what: str, err: Exception) -> None:

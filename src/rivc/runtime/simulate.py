@@ -23,13 +23,14 @@ How it is computed, and why it is exact:
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
 - The output layer is linear in the spikes, so it is applied once to the spike counts.
-- Once a process has simulated enough batches, layer 1 (reset by subtraction) and each IF
+- Once a process has spent a while in the simulation, layer 1 (reset by subtraction) and each IF
   layer run as one compiled pass over all T steps (:mod:`rivc.runtime.kernels`), with the
   same numbers; ``kernels.set_compile("off")`` keeps everything eager.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -189,21 +190,26 @@ def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
     obs = torch.as_tensor(obs)
+    fast = kernels.use_compiled(snn.timesteps)  # the same numbers, one pass per layer
+    start = time.perf_counter()
     size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
     if len(obs) <= size:
-        return _simulate(snn, obs)
-    parts = [_simulate(snn, obs[i : i + size]) for i in range(0, len(obs), size)]
-    return SimResult(p=torch.cat([r.p for r in parts]),
-                     counts=[torch.cat(c) for c in zip(*(r.counts for r in parts))])
+        result = _simulate(snn, obs, fast)
+    else:
+        parts = [_simulate(snn, obs[i : i + size], fast) for i in range(0, len(obs), size)]
+        result = SimResult(p=torch.cat([r.p for r in parts]),
+                           counts=[torch.cat(c) for c in zip(*(r.counts for r in parts))])
+    if not fast:
+        kernels.spent_eagerly(time.perf_counter() - start)
+    return result
 
 
-def _simulate(snn: SNN, obs: Tensor) -> SimResult:
+def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     rule = get_neuron(snn.neuron)
     x = prepare_input(obs, scale=snn.input_scale, constant=snn.input_bias,
                       bounds=snn.input_bounds, levels=snn.input_levels)
     T = snn.timesteps
     d = snn.derived
-    fast = kernels.use_compiled(T)  # the same numbers, one pass per layer (kernels.py)
     c = _apply(snn.layers[0], x, d.first)
     first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict)
              if fast and rule.reset == "subtract" else None)
