@@ -30,9 +30,10 @@ def compile_on():
 
 # each case compiles its own kernels (a few seconds): every rule once, then the other dtype,
 # a large (threaded) layer and a batch of one
-CASES = [(rule, torch.float32, (2, 3, 4, 4)) for rule in RULES] + [
-    (RULES[0], torch.float64, (7, 5)), (RULES[1], torch.float32, (kernels.PARALLEL_MIN + 3,)),
-    (RULES[0], torch.float32, (1,))]
+SMALL = (2, 3, 4, kernels.IF_MIN // 24 + 1)
+CASES = [(rule, torch.float32, SMALL) for rule in RULES] + [
+    (RULES[0], torch.float64, (kernels.IF_MIN + 7,)),
+    (RULES[1], torch.float32, (kernels.PARALLEL_MIN + 3,))]
 
 
 @pytest.mark.parametrize("rule,dtype,shape", CASES,
@@ -56,7 +57,7 @@ def test_if_kernel_for_several_thresholds_in_one_process(threshold):
     """Each threshold is its own kernel (a float argument of one compiled function would be
     made symbolic, and torch 2.13's graph cache then mixes values up)."""
     rule = get_neuron("rate-exact")
-    current = torch.randint(-3, 5, (15, 9), generator=torch.Generator().manual_seed(1))
+    current = torch.randint(-3, 5, (15, kernels.IF_MIN), generator=torch.Generator().manual_seed(1))
     current = current.float() * (threshold / 4)
     want = S.if_layer(current, threshold, rule)
     spikes, _ = kernels.compiled_if(current, threshold, rule.v0, rule.strict, True, True)
@@ -75,6 +76,8 @@ def test_first_layer_kernel_equals_the_closed_form_at_ties(rule, timesteps):
     want_spikes, want_counts = S.first_layer_spikes(c, timesteps, rule)
     assert torch.equal(spikes, want_spikes) and torch.equal(counts, want_counts)
     assert kernels.compiled_first_layer(c[:2], timesteps, rule.v0, rule.strict) is None
+    assert kernels.compiled_if(torch.ones(timesteps, 2, kernels.IF_MIN // 2 - 1), 1.0, rule.v0,
+                               rule.strict, True, True) is None  # small: the eager loop
 
 
 def _same(a, b):

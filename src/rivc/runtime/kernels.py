@@ -43,13 +43,17 @@ AUTO_MIN_SECONDS = 30.0
 MAX_UNROLL = 63
 """The longest T the kernels unroll (6-bit activations); longer ones run eagerly."""
 
-PARALLEL_MIN = 2**16
+PARALLEL_MIN = 2**13
 """Layers of at least this many neurons (× observations) get their own compiled kernels:
 inductor decides whether a kernel of a dynamic size runs on several threads from the size it
 first sees, so small and large batches are compiled apart."""
 
 FIRST_MIN = 4096
 """Layer 1 runs compiled from this many currents (neurons × observations) up."""
+
+IF_MIN = 2048
+"""An IF layer runs compiled from this many neurons × observations up; below it, the eager
+loop's few dozen small operations cost about what a compiled call's entry does."""
 
 _state = {"setting": "auto", "eager_s": 0.0, "failed": False}
 _lock = threading.Lock()
@@ -179,6 +183,25 @@ def _call(fn: Callable, flat: Tensor, scalars: tuple[Tensor, ...], *consts):
         return None
 
 
+class _MemoryOrder:
+    """The dimensions of ``t`` after its first ``lead`` flattened in the order they lie in
+    memory: a view for a dense tensor of any layout (channels-last included), and back."""
+
+    def __init__(self, t: Tensor, lead: int) -> None:
+        self.lead = lead
+        self.rest = sorted(range(lead, t.dim()), key=lambda i: -t.stride(i))
+        permuted = t.permute([*range(lead), *self.rest])
+        self.shape = permuted.shape[lead:]
+        self.flat = permuted.reshape(*permuted.shape[:lead], -1)
+
+    def restore(self, out: Tensor, lead: int) -> Tensor:
+        """``out[*lead dims, M]`` as ``[*lead dims, *t.shape[self.lead:]]``, laid out like
+        ``t`` (a view)."""
+        full = out.reshape(*out.shape[:lead], *self.shape)
+        dims = range(self.lead, self.lead + len(self.shape))
+        return full.permute([*range(lead), *(lead + self.rest.index(i) for i in dims)])
+
+
 def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
                          ) -> tuple[Tensor, Tensor] | None:
     """:func:`first_layer_steps` compiled, on ``c`` of any shape: ``(spikes [T, *c.shape],
@@ -187,23 +210,26 @@ def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
     compiled call's entry)."""
     if c.numel() < FIRST_MIN:
         return None
-    out = _call(first_layer_steps, c.reshape(-1), (_scalar(v0, torch.float64, c.device),),
+    order = _MemoryOrder(c, 0)
+    out = _call(first_layer_steps, order.flat, (_scalar(v0, torch.float64, c.device),),
                 timesteps, strict)
     if out is None:
         return None
     spikes, counts = out
-    return spikes.reshape(timesteps, *c.shape), counts.reshape(c.shape)
+    return order.restore(spikes, 1), order.restore(counts, 0)
 
 
 def compiled_if(current: Tensor, threshold: float, v0: float, strict: bool, subtract: bool,
                 trains: bool) -> tuple[Tensor | None, Tensor] | None:
     """:func:`if_steps` compiled, on ``current[T, ...]`` of any shape; ``None`` if the compile
-    failed."""
-    T, shape = current.shape[0], current.shape[1:]
+    failed, or for fewer than :data:`IF_MIN` neurons × observations."""
+    if current[0].numel() < IF_MIN:
+        return None
     scalars = (_scalar(threshold, current.dtype, current.device),
                _scalar(threshold * v0, current.dtype, current.device))
-    out = _call(if_steps, current.reshape(T, -1), scalars, strict, subtract, trains)
+    order = _MemoryOrder(current, 1)
+    out = _call(if_steps, order.flat, scalars, strict, subtract, trains)
     if out is None:
         return None
     spikes, counts = out
-    return (None if spikes is None else spikes.reshape(T, *shape)), counts.reshape(shape)
+    return (None if spikes is None else order.restore(spikes, 1)), order.restore(counts, 0)
