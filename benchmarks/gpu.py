@@ -6,7 +6,9 @@ simulation time, on the device and on the CPU in the same run.
   the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, 4-bit, for ``--steps``
   steps after a warm-up, on random data;
 - SNN simulation: the converted SNN of each net (rate-exact, T = 15), ms per call at batch 1
-  and at a large batch (1024 MLP / 64 CNN).
+  and at a large batch (1024 MLP / 64 CNN), with the neuron dynamics eager (``compile off``)
+  and compiled (``compile on``, :mod:`rivc.runtime.kernels`); the spike counts of every
+  device and setting are checked equal to the eager CPU ones (exact arithmetic: no TF32).
 
 Device and CPU are timed alternately over ``--rounds`` rounds; medians, and the device/CPU
 ratio. Under 5 minutes on a GPU machine with the defaults.
@@ -25,6 +27,7 @@ import torch
 from rivc.learn.convert import convert
 from rivc.learn.learners import fit_targets
 from rivc.learn.nets import cnn, mlp
+from rivc.runtime import kernels
 
 
 def nets():
@@ -56,14 +59,20 @@ def update_steps_per_s(net, obs_shape, device, steps: int, compile: str = "off")
     return done / (time.perf_counter() - t0)
 
 
-def snn_ms(snn, obs_shape, batch: int, device, repeats: int = 5) -> float:
+def snn_ms(snn, obs_shape, batch: int, device, compile: str, repeats: int = 5) -> float:
     from dataclasses import replace
 
+    g = torch.Generator().manual_seed(batch)
+    x = (torch.randint(0, 256, (batch, *obs_shape), generator=g).to(torch.uint8)
+         if len(obs_shape) == 3 else torch.randn(batch, *obs_shape, generator=g))
+    kernels.set_compile("off")
+    want = snn.spike_counts(x)[-1]  # eager, on the CPU
     snn = replace(snn, layers=tuple(replace(la, weight=la.weight.to(device))
                                     for la in snn.layers))
-    x = (torch.randint(0, 256, (batch, *obs_shape), device=device).to(torch.uint8)
-         if len(obs_shape) == 3 else torch.randn(batch, *obs_shape, device=device))
-    snn(x)
+    x = x.to(device)
+    kernels.set_compile(compile)
+    if not torch.equal(snn.spike_counts(x)[-1].cpu(), want):
+        raise SystemExit(f"spike counts on {device} (compile {compile}) differ from the CPU's")
     _sync(device)
     times = []
     for _ in range(repeats):
@@ -71,6 +80,7 @@ def snn_ms(snn, obs_shape, batch: int, device, repeats: int = 5) -> float:
         snn(x)
         _sync(device)
         times.append(time.perf_counter() - t0)
+    kernels.set_compile("auto")
     return statistics.median(times) * 1e3
 
 
@@ -96,8 +106,9 @@ def main() -> None:
                                        []).append(update_steps_per_s(net, shape, d, steps,
                                                                      compile))
                 for b in (1, big):
-                    results.setdefault((name, f"SNN ms/call, batch {b}", str(d)), []).append(
-                        snn_ms(snn, shape, b, d))
+                    for compile in ("off", "on"):
+                        results.setdefault((name, f"SNN ms, batch {b} {compile:>3}", str(d)),
+                                           []).append(snn_ms(snn, shape, b, d, compile))
     print(f"{'net':<18} {'measure':<24} " + " ".join(f"{str(d):>12}" for d in devices)
           + ("   device/cpu" if len(devices) > 1 else ""))
     for key in dict.fromkeys((n, m) for n, m, _ in results):

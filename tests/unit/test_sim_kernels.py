@@ -168,3 +168,15 @@ def test_a_run_compiled_is_the_run_eager(tmp_path):
     assert out["on"][0] == out["off"][0] and out["on"][2] == out["off"][2]
     assert out["on"][1].keys() == out["off"][1].keys()
     assert all(torch.equal(out["on"][1][k], out["off"][1][k]) for k in out["on"][1])
+
+
+def test_on_cuda_the_products_are_full_float32_for_the_simulation():
+    """cuDNN convolutions default to TF32 on CUDA; the simulation switches to IEEE float32 for
+    its duration and back (the flags exist, and are checked, without a GPU)."""
+    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
+    before = (conv.fp32_precision, matmul.fp32_precision)
+    with S.ieee_float32(torch.device("cuda")):
+        assert (conv.fp32_precision, matmul.fp32_precision) == ("ieee", "ieee")
+    assert (conv.fp32_precision, matmul.fp32_precision) == before
+    with S.ieee_float32(torch.device("cpu")):
+        assert (conv.fp32_precision, matmul.fp32_precision) == before

@@ -30,7 +30,9 @@ How it is computed, and why it is exact:
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -194,9 +196,31 @@ def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
     return max(1, CHUNK_ELEMENTS // (snn.timesteps * largest))
 
 
+@contextlib.contextmanager
+def ieee_float32(device: torch.device) -> Iterator[None]:
+    """Full float32 products on a CUDA device for the duration: cuDNN convolutions default to
+    TF32 there (10-bit mantissa inputs), which would round layer 1's inputs and any hidden
+    weight above 2^11, so the spikes would no longer be the exact ones. No-op elsewhere."""
+    if device.type != "cuda":
+        yield
+        return
+    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
+    before = (conv.fp32_precision, matmul.fp32_precision)
+    conv.fp32_precision = matmul.fp32_precision = "ieee"
+    try:
+        yield
+    finally:
+        conv.fp32_precision, matmul.fp32_precision = before
+
+
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
     obs = torch.as_tensor(obs)
+    with ieee_float32(obs.device):
+        return _chunks(snn, obs)
+
+
+def _chunks(snn: SNN, obs: Tensor) -> SimResult:
     fast = kernels.use_compiled(snn.timesteps)  # the same numbers, one pass per layer
     start = time.perf_counter()
     size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
