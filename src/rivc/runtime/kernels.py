@@ -108,12 +108,13 @@ def first_layer_steps(c: Tensor, v0: Tensor, timesteps: int, strict: bool
     (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``) in float64, ``s(t) = N(t) − N(t−1)``;
     ``v0`` a float64 scalar tensor."""
     c64 = c.to(torch.float64)
+    if not strict:  # ⌊t·c + v0⌋ is in [0, t] for c in [0, 1]: clip c once, not N(t) each step
+        c64 = torch.clamp(c64, min=0.0, max=1.0)
     prev = torch.zeros_like(c64)
     steps = []
     for t in range(1, timesteps + 1):
         n = c64 * float(t) + v0
-        n = torch.ceil(n) - 1.0 if strict else torch.floor(n)
-        n = torch.clamp(n, min=0.0, max=float(t))
+        n = torch.clamp(torch.ceil(n) - 1.0, min=0.0, max=float(t)) if strict else torch.floor(n)
         steps.append((n - prev).to(torch.float32))
         prev = n
     return torch.stack(steps), prev.to(torch.float32)

@@ -95,11 +95,9 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
     t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
         -1, *([1] * c.dim()))
     if rule.reset == "subtract":  # one float64 tensor, updated in place
-        n = torch.mul(t, c64).add_(rule.v0)  # t·c is exact in float64
-        if rule.strict:
-            n.ceil_().sub_(1.0)
-        else:
-            n.floor_()
+        if not rule.strict:  # ⌊t·c + v0⌋ lies in [0, t] for c in [0, 1]: clip c, not N(t)
+            return torch.mul(t, c64.clamp(0.0, 1.0)).add_(rule.v0).floor_().to(torch.float32)
+        n = torch.mul(t, c64).add_(rule.v0).ceil_().sub_(1.0)  # t·c is exact in float64
         return torch.minimum(n.clamp_min_(0.0), t, out=n).to(torch.float32)
     never = timesteps + 1.0
     m = _first_crossing(c64, 1.0, rule.strict, never)
