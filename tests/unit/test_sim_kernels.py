@@ -180,3 +180,38 @@ def test_on_cuda_the_products_are_full_float32_for_the_simulation():
     assert (conv.fp32_precision, matmul.fp32_precision) == before
     with S.ieee_float32(torch.device("cpu")):
         assert (conv.fp32_precision, matmul.fp32_precision) == before
+
+
+def test_layer_1_with_v0_next_to_one_never_fires_more_than_t():
+    """``t·c + v0`` rounds up to t + 1 in float64 for c ≥ 1 and v0 within 2^-50 of 1; the
+    count must stay T (both paths; found by review)."""
+    rule = IFNeuron("v0-near-1", strict=False, reset="subtract", v0=0.9999999999999999)
+    c = torch.tensor([1.0, 2.0, 0.5, -1.0]).repeat(kernels.FIRST_MIN // 4 + 1)
+    _, counts = S.first_layer_spikes(c, 15, rule)
+    assert counts[:4].tolist() == [15.0, 15.0, 8.0, 0.0]
+    _, compiled = kernels.compiled_first_layer(c, 15, rule.v0, rule.strict)
+    assert torch.equal(compiled, counts)
+
+
+def test_counts_are_contiguous_whatever_layout_a_layer_ran_in(compile_on):
+    net = cnn((3, 20, 20), 4, bits=4, convs=((8, 5, 2, 1), (8, 3, 1, 0)), hidden=(16,),
+              input_scale=1 / 255)
+    obs = torch.randint(0, 256, (40, 3, 20, 20), generator=torch.Generator().manual_seed(3))
+    counts = S.simulate(convert(net), obs.to(torch.uint8)).counts
+    assert all(c.is_contiguous() for c in counts)
+    assert counts[0].view(40, -1).shape == (40, 8 * 9 * 9)
+
+
+def test_each_timestep_count_is_its_own_kernel_and_a_failure_stops_all_attempts():
+    rule = get_neuron("rate-exact")
+    for T in (2, 3, 5):
+        cur = torch.randint(-2, 4, (T, kernels.IF_MIN), generator=torch.Generator().manual_seed(T))
+        spikes, _ = kernels.compiled_if(cur.float(), 3.0, rule.v0, False, True, True)
+        assert torch.equal(spikes, S.if_layer(cur.float(), 3.0, rule))
+    keys = [k for k in kernels._compiled if k[0] == "if_steps" and k[4][0] in (2, 3, 5)]
+    assert len({k[4] for k in keys}) == 3
+    kernels._state["failed"] = True
+    try:  # after a failed compile nothing is attempted again: the callers run eagerly
+        assert kernels.compiled_if(cur.float(), 3.0, rule.v0, False, True, True) is None
+    finally:
+        kernels._state["failed"] = False

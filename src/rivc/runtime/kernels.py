@@ -108,13 +108,14 @@ def first_layer_steps(c: Tensor, v0: Tensor, timesteps: int, strict: bool
     (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``) in float64, ``s(t) = N(t) − N(t−1)``;
     ``v0`` a float64 scalar tensor."""
     c64 = c.to(torch.float64)
-    if not strict:  # ⌊t·c + v0⌋ is in [0, t] for c in [0, 1]: clip c once, not N(t) each step
-        c64 = torch.clamp(c64, min=0.0, max=1.0)
+    if not strict:  # ⌊t·c + v0⌋ ≥ 0 for c ≥ 0: clip c below once, not N(t) each step
+        c64 = torch.clamp(c64, min=0.0)
     prev = torch.zeros_like(c64)
     steps = []
     for t in range(1, timesteps + 1):
         n = c64 * float(t) + v0
-        n = torch.clamp(torch.ceil(n) - 1.0, min=0.0, max=float(t)) if strict else torch.floor(n)
+        n = (torch.clamp(torch.ceil(n) - 1.0, min=0.0, max=float(t)) if strict
+             else torch.clamp(torch.floor(n), max=float(t)))  # v0 near 1 can round to t + 1
         steps.append((n - prev).to(torch.float32))
         prev = n
     return torch.stack(steps), prev.to(torch.float32)
@@ -157,7 +158,7 @@ def _kernel(fn: Callable, key: tuple) -> Callable:
     under it, so they stay Python constants (a float that changed between calls of one
     compiled function would become a symbolic input), and the cache never nears dynamo's
     recompile limit."""
-    if key not in _compiled:
+    if key not in _compiled:  # key: name, dtype, device, large, leading dims (T), constants
         copy = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__)
         large = key[3]  # threads for a large layer, whatever size the first call has
         _compiled[key] = torch.compile(copy, fullgraph=True,
@@ -171,12 +172,14 @@ def _call(fn: Callable, flat: Tensor, scalars: tuple[Tensor, ...], *consts):
     caller's eager code. Numbers go in as scalar tensors (``scalars``): a Python float
     argument becomes a symbolic input, and torch 2.13's FX graph cache then hands one
     compiled graph out for another float value (wrong spikes; seen with ϑ = 3 then 255)."""
+    if _state["failed"]:
+        return None
     torch._dynamo.maybe_mark_dynamic(flat, flat.dim() - 1)
     large = flat.shape[-1] >= PARALLEL_MIN
+    key = (fn.__name__, flat.dtype, flat.device.type, large, tuple(flat.shape[:-1]), *consts)
     try:
         with _lock:
-            return _kernel(fn, (fn.__name__, flat.dtype, flat.device.type, large, *consts))(
-                flat, *scalars, *consts)
+            return _kernel(fn, key)(flat, *scalars, *consts)
     except Exception as err:  # noqa: BLE001 - any compiler failure falls back to eager
         if not _state["failed"]:
             _state["failed"] = True

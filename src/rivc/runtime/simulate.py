@@ -31,6 +31,7 @@ How it is computed, and why it is exact:
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -64,12 +65,35 @@ def _rule(neuron: str | IFNeuron) -> IFNeuron:
     return neuron if isinstance(neuron, IFNeuron) else get_neuron(neuron)
 
 
+_PRECISION_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def ieee_float32(device: torch.device) -> Iterator[None]:
+    """Full float32 products on a CUDA device for the block: cuDNN convolutions default to
+    TF32 there (10-bit mantissa inputs), which would round layer 1's inputs and any hidden
+    weight above 2^11, so the spikes would no longer be the exact ones. The flags are
+    process-wide: the block holds a lock, and restores them on the way out. No-op elsewhere."""
+    if device.type != "cuda":
+        yield
+        return
+    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
+    with _PRECISION_LOCK:
+        before = (conv.fp32_precision, matmul.fp32_precision)
+        conv.fp32_precision = matmul.fp32_precision = "ieee"
+        try:
+            yield
+        finally:
+            conv.fp32_precision, matmul.fp32_precision = before
+
+
 def _apply(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
-    if layer.kind == "conv":
-        return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
-    if x.dim() > 2:
-        x = x.flatten(1)
-    return F.linear(x, weight)
+    with ieee_float32(x.device):
+        if layer.kind == "conv":
+            return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
+        if x.dim() > 2:
+            x = x.flatten(1)
+        return F.linear(x, weight)
 
 
 def _first_crossing(c: Tensor, bound: float, strict: bool, never: float) -> Tensor:
@@ -95,8 +119,9 @@ def first_layer_cumulative(c: Tensor, timesteps: int, neuron: str | IFNeuron) ->
     t = torch.arange(1, timesteps + 1, dtype=torch.float64, device=c.device).view(
         -1, *([1] * c.dim()))
     if rule.reset == "subtract":  # one float64 tensor, updated in place
-        if not rule.strict:  # ⌊t·c + v0⌋ lies in [0, t] for c in [0, 1]: clip c, not N(t)
-            return torch.mul(t, c64.clamp(0.0, 1.0)).add_(rule.v0).floor_().to(torch.float32)
+        if not rule.strict:  # ⌊t·c + v0⌋ ≥ 0 for c ≥ 0: clip c below once, not N(t) each step
+            n = torch.mul(t, c64.clamp(min=0.0)).add_(rule.v0).floor_()
+            return torch.minimum(n, t, out=n).to(torch.float32)  # (v0 near 1 can round to t+1)
         n = torch.mul(t, c64).add_(rule.v0).ceil_().sub_(1.0)  # t·c is exact in float64
         return torch.minimum(n.clamp_min_(0.0), t, out=n).to(torch.float32)
     never = timesteps + 1.0
@@ -194,31 +219,9 @@ def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
     return max(1, CHUNK_ELEMENTS // (snn.timesteps * largest))
 
 
-@contextlib.contextmanager
-def ieee_float32(device: torch.device) -> Iterator[None]:
-    """Full float32 products on a CUDA device for the duration: cuDNN convolutions default to
-    TF32 there (10-bit mantissa inputs), which would round layer 1's inputs and any hidden
-    weight above 2^11, so the spikes would no longer be the exact ones. No-op elsewhere."""
-    if device.type != "cuda":
-        yield
-        return
-    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
-    before = (conv.fp32_precision, matmul.fp32_precision)
-    conv.fp32_precision = matmul.fp32_precision = "ieee"
-    try:
-        yield
-    finally:
-        conv.fp32_precision, matmul.fp32_precision = before
-
-
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
     obs = torch.as_tensor(obs)
-    with ieee_float32(obs.device):
-        return _chunks(snn, obs)
-
-
-def _chunks(snn: SNN, obs: Tensor) -> SimResult:
     fast = kernels.use_compiled(snn.timesteps)  # the same numbers, one pass per layer
     start = time.perf_counter()
     size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
@@ -245,7 +248,7 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict)
              if fast and rule.reset == "subtract" else None)
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
-    counts = [count]
+    counts = [count.contiguous()]
     batch = x.shape[0]
     hidden = list(zip(snn.layers[1:-1], d.hidden))
     for i, (layer, w) in enumerate(hidden):
@@ -260,7 +263,7 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
         else:
             spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
             count = spikes.sum(0)
-        counts.append(count)
+        counts.append(count.contiguous())  # whatever layout the layer ran in
     out = snn.layers[-1]
     total = _apply(out, counts[-1].to(torch.float64), d.out)
     p = (snn.sigma / out.grid) * total / T
