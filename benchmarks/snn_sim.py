@@ -9,8 +9,8 @@ and the same inputs:
 - ``rivc eager``: :func:`rivc.runtime.simulate.simulate` with ``compile`` off (the neuron
   dynamics as a few tensor operations per step);
 - ``rivc``: the same with ``compile`` on: layer 1 and each IF layer one compiled pass
-  (:mod:`rivc.runtime.kernels`), what a process runs after its first
-  ``kernels.AUTO_MIN_CALLS`` calls;
+  (:mod:`rivc.runtime.kernels`), what a process runs once it has spent
+  ``kernels.AUTO_MIN_SECONDS`` in the eager simulation;
 - ``floor``: the least dense work an exact simulation needs, "hoisted": layer 1's product once,
   every hidden layer's product on the T-folded batch, the output on the counts — no neuron
   dynamics at all (the spike trains fed to it are the simulator's own);
