@@ -259,11 +259,16 @@ SAMPLE_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated")
 """The per-step arrays of a :class:`Samples` message (``final_obs`` is per episode)."""
 
 
+def _episode_ends(lengths: list[int]) -> np.ndarray:
+    """The row of each episode's last step, episodes of ``lengths`` steps one after another."""
+    return np.cumsum(np.asarray(lengths, dtype=np.int64)) - 1
+
+
 def pack_samples(t: Transitions, lengths: list[int]) -> dict[str, Array]:
     """The arrays of a :class:`Samples` message for transitions ``t`` of episodes of
     ``lengths`` steps, episode after episode: the per-step arrays and each episode's final
     observation."""
-    ends = np.cumsum(np.asarray(lengths, dtype=np.int64)) - 1
+    ends = _episode_ends(lengths)
     out = {k: pack_array(np.asarray(getattr(t, k))) for k in SAMPLE_ARRAYS}
     out["final_obs"] = pack_array(np.asarray(t.next_obs)[ends])
     return out
@@ -306,8 +311,7 @@ def to_transitions(msg: Samples, *, obs_shape: tuple[int, ...], obs_dtype: str,
     next_obs = np.empty_like(obs)
     if n:
         next_obs[:-1] = obs[1:]
-        ends = np.cumsum(np.asarray(msg.lengths, dtype=np.int64)) - 1
-        next_obs[ends] = arrays.pop("final_obs")
+        next_obs[_episode_ends(msg.lengths)] = arrays.pop("final_obs")
     else:
         arrays.pop("final_obs")
     return Transitions(**arrays, next_obs=next_obs,

@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import queue
 import threading
-import warnings
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -38,13 +37,12 @@ from torch import Tensor
 
 from rivc.learn.nets import QNet
 from rivc.learn.quant import FLOAT_BITS, QConv2d, grid_steps
-from rivc.runtime.kernels import check_setting
-
-# ``compile`` setting of the update step: ``auto`` compiles updates of at least
-# AUTO_MIN_STEPS gradient steps (a compile costs a few seconds the first time a process meets
-# a network shape), ``on`` always, ``off`` never. The choices are the SNN simulation's too.
+from rivc.runtime.kernels import check_setting, warn_failed
 
 AUTO_MIN_STEPS = 500
+"""``compile`` setting ``auto`` compiles updates of at least this many gradient steps (a
+compile costs a few seconds the first time a process meets a network shape); ``on`` always,
+``off`` never (:data:`rivc.runtime.kernels.COMPILE_CHOICES`, shared with the simulation)."""
 
 
 def should_compile(setting: str, steps: int) -> bool:
@@ -206,14 +204,6 @@ def _compiled(qnet: QNet, plan: tuple) -> Callable:
     return _COMPILED[key]
 
 
-def compile_failed(err: Exception) -> None:
-    """Warn once that compilation failed and the eager step is used instead."""
-    warnings.warn(f"torch.compile of the update step failed ({type(err).__name__}: "
-                  f"{str(err).splitlines()[0] if str(err) else ''}); using the eager step "
-                  "(same numbers, slower). Set compile='off' to skip the attempt.",
-                  RuntimeWarning, stacklevel=3)
-
-
 class DirectAdam:
     """``opt.step()`` of a fused ``torch.optim.Adam`` with one parameter group, as its two
     kernel calls (``_foreach_add_`` on the steps, ``_fused_adam_``) on the optimizer's own
@@ -267,7 +257,7 @@ class CompiledUpdate:
         try:
             loss, grads = self.fn(self.params, noise, obs, actions, y)
         except Exception as err:  # no C++ compiler, an unsupported backend
-            compile_failed(err)
+            warn_failed("the update step", err)
             self.failed = True
             return None
         if self.adam is None and DirectAdam.usable(self.opt):

@@ -88,12 +88,18 @@ def ieee_float32(device: torch.device) -> Iterator[None]:
 
 
 def _apply(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
-    with ieee_float32(x.device):
-        if layer.kind == "conv":
-            return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
-        if x.dim() > 2:
-            x = x.flatten(1)
-        return F.linear(x, weight)
+    if x.is_cuda:  # (the context is not entered on the CPU's hot path)
+        with ieee_float32(x.device):
+            return _product(layer, x, weight)
+    return _product(layer, x, weight)
+
+
+def _product(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
+    if layer.kind == "conv":
+        return F.conv2d(x, weight, stride=layer.stride, padding=layer.padding)
+    if x.dim() > 2:
+        x = x.flatten(1)
+    return F.linear(x, weight)
 
 
 def _first_crossing(c: Tensor, bound: float, strict: bool, never: float) -> Tensor:
