@@ -105,16 +105,16 @@ def test_compile_setting_and_auto():
         kernels.set_compile("fast")
     try:
         kernels.set_compile("off")
-        assert not kernels.use_compiled(15)
+        assert not kernels.use_compiled()
         kernels.set_compile("on")
-        assert kernels.use_compiled(15) and not kernels.use_compiled(kernels.MAX_UNROLL + 1)
+        assert kernels.use_compiled()
         kernels.set_compile("auto")
         spent = kernels._state["eager_s"]
         kernels._state["eager_s"] = 0.0
         kernels.spent_eagerly(kernels.AUTO_MIN_SECONDS - 0.5)
-        assert not kernels.use_compiled(15)
+        assert not kernels.use_compiled()
         kernels.spent_eagerly(0.5)
-        assert kernels.use_compiled(15) and not kernels.use_compiled(kernels.MAX_UNROLL + 1)
+        assert kernels.use_compiled()
         kernels._state["eager_s"] = 0.0
         snn = convert(mlp(4, (16,), 2, bits=4))
         S.simulate(snn, torch.randn(3, 4))  # eager under auto: its time is counted
@@ -215,3 +215,66 @@ def test_each_timestep_count_is_its_own_kernel_and_a_failure_stops_all_attempts(
         assert kernels.compiled_if(cur.float(), 3.0, rule.v0, False, True, True) is None
     finally:
         kernels._state["failed"] = False
+
+
+def test_blocks_cover_the_timesteps_in_equal_calls():
+    assert kernels.blocks(15) == [(0, 15)]
+    assert kernels.blocks(kernels.MAX_UNROLL) == [(0, kernels.MAX_UNROLL)]
+    assert kernels.blocks(64) == [(0, 32), (32, 32)]
+    assert kernels.blocks(255) == [(0, 51), (51, 51), (102, 51), (153, 51), (204, 51)]
+    assert kernels.blocks(130) == [(0, 44), (44, 44), (88, 42)]
+    for T in (1, 63, 64, 127, 255, 1000, 4095):
+        b = kernels.blocks(T)
+        assert b[0][0] == 0 and all(s <= kernels.MAX_UNROLL for _, s in b)
+        assert all(t0 + s == t1 for (t0, s), (t1, _) in zip(b, b[1:])) and sum(s for _, s in b) == T
+
+
+@pytest.mark.parametrize("rule", RULES[:2], ids=lambda r: r.name)
+def test_8_bit_timesteps_run_compiled_in_blocks_with_the_eager_spikes(rule):
+    """T = 255 (five blocks of 51): layer 1, and IF layers whose float32 current enters a
+    float64 membrane, membranes and counts carried across the blocks."""
+    T, threshold = 255, 255.0
+    g = torch.Generator().manual_seed(255)
+    n = kernels.FIRST_MIN + 9
+    c = torch.cat([torch.randint(-8, 300, (n // 2,), generator=g) / 256.0,
+                   torch.rand(n - n // 2, generator=g) * 1.2 - 0.1]).float()
+    if rule.reset == "subtract":
+        spikes, counts = kernels.compiled_first_layer(c, T, rule.v0, rule.strict)
+        want_spikes, want_counts = S.first_layer_spikes(c, T, rule)
+        assert torch.equal(spikes, want_spikes) and torch.equal(counts, want_counts)
+    # whole-number currents around ϑ/4 per step: ties at ϑ, and drifts of thousands over T
+    current = torch.randint(-200, 330, (T, 3, kernels.IF_MIN // 3 + 1), generator=g).float()
+    want = S.if_layer(current.double(), threshold, rule).to(torch.float32)
+    assert torch.equal(S.if_layer(current, threshold, rule, torch.float64), want)
+    for trains in (True, False):
+        spikes, counts = kernels.compiled_if(current, threshold, rule.v0, rule.strict,
+                                             rule.reset == "subtract", trains, torch.float64)
+        assert torch.equal(counts, want.sum(0))
+        assert (spikes is None) if not trains else torch.equal(spikes, want)
+
+
+def test_an_8_bit_net_convolves_in_float32_and_integrates_in_float64(compile_on, monkeypatch):
+    """One step's current of an 8-bit net (≤ σ·n·255 per neuron) is exact in float32 though
+    its membrane over T = 255 steps needs float64: the product runs in float32 and the spikes
+    are those of an all-float64 simulation, eager or compiled."""
+    from rivc.runtime.snn import SNN
+
+    torch.manual_seed(8)
+    net = cnn((3, 20, 20), 4, bits=8, convs=((8, 5, 2, 1), (16, 3, 1, 0)), hidden=(48,),
+              input_scale=1 / 255)
+    obs = torch.randint(0, 256, (6, 3, 20, 20)).to(torch.uint8)
+    snn = convert(net)
+    assert snn.timesteps == 255
+    d = snn.derived
+    assert [w.dtype for w in d.hidden] == [torch.float32] * 2
+    assert d.membrane == (torch.float64, torch.float64)
+    got = {}
+    for setting in ("on", "off"):
+        kernels.set_compile(setting)
+        got[setting] = S.simulate(snn, obs)
+    monkeypatch.setattr(S, "_product_dtype", S._hidden_dtype)  # the old all-float64 path
+    wide = SNN.from_parts(*snn.to_parts())
+    assert [w.dtype for w in wide.derived.hidden] == [torch.float64] * 2
+    want = S.simulate(wide, obs)
+    assert sum(float(c.sum()) for c in want.counts[1:]) > 0
+    assert _same(got["on"], want) and _same(got["off"], want)

@@ -18,8 +18,9 @@ test_sim_kernels.py`` checks it on both neuron rules, at ties, in float32 and fl
 compiles once a process has spent :data:`AUTO_MIN_SECONDS` in the eager simulation (a
 compile costs a few seconds each time a process meets a new rule, T or layer size class, so
 short runs such as ``cartpole-quick`` never pay for it and long ones soon do), ``on`` from
-the first call, ``off`` never. T above :data:`MAX_UNROLL` stays eager
-(the unrolled loop would be too long to compile). A compile that fails (no C++ compiler,
+the first call, ``off`` never. T above :data:`MAX_UNROLL` runs in blocks of at most that
+many steps (:func:`blocks`), the membranes and counts carried from one to the next, so an
+8-bit net's T = 255 is five compiled calls per layer. A compile that fails (no C++ compiler,
 for instance) warns once and the process goes on eagerly.
 """
 
@@ -41,7 +42,7 @@ AUTO_MIN_SECONDS = 30.0
 """``auto`` compiles the simulation once a process has spent this long in it eagerly."""
 
 MAX_UNROLL = 63
-"""The longest T the kernels unroll (6-bit activations); longer ones run eagerly."""
+"""The most timesteps one kernel call unrolls (6-bit activations); longer T runs in blocks."""
 
 PARALLEL_MIN = 2**13
 """Layers of at least this many neurons (× observations) get their own compiled kernels:
@@ -52,8 +53,14 @@ FIRST_MIN = 4096
 """Layer 1 runs compiled from this many currents (neurons × observations) up."""
 
 IF_MIN = 2048
-"""An IF layer runs compiled from this many neurons × observations up; below it, the eager
-loop's few dozen small operations cost about what a compiled call's entry does."""
+"""An IF layer runs compiled from this many neurons × observations up, or from
+:data:`IF_MIN_STEPS` timesteps; below both, the eager loop's few dozen small operations cost
+about what a compiled call's entry (~0.1 ms) does."""
+
+IF_MIN_STEPS = 32
+"""From this many timesteps every IF layer runs compiled, however small: the eager loop's
+3·T calls then cost more than the compiled calls (at T = 255, 64 neurons: 2.6 ms eagerly,
+0.7 ms compiled, ``benchmarks/snn_sim.py``)."""
 
 _state = {"setting": "auto", "eager_s": 0.0, "failed": False}
 _lock = threading.Lock()
@@ -77,10 +84,10 @@ def get_compile() -> str:
     return str(_state["setting"])
 
 
-def use_compiled(timesteps: int) -> bool:
+def use_compiled() -> bool:
     """Whether this call of the simulation runs the compiled kernels."""
     setting = _state["setting"]
-    if _state["failed"] or setting == "off" or timesteps > MAX_UNROLL:
+    if _state["failed"] or setting == "off":
         return False
     return setting == "on" or _state["eager_s"] >= AUTO_MIN_SECONDS
 
@@ -101,44 +108,54 @@ def warn_failed(what: str, err: Exception) -> None:
 # ------------------------------------------------------------------------------ the kernels
 
 
-def first_layer_steps(c: Tensor, v0: Tensor, timesteps: int, strict: bool
-                      ) -> tuple[Tensor, Tensor]:
-    """Layer 1 with reset by subtraction (ϑ = 1) for constant currents ``c[M]`` (float32):
-    ``(spikes [T, M], counts [M])`` in float32, from ``N(t) = clip(⌊t·c + v0⌋, 0, t)``
-    (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``) in float64, ``s(t) = N(t) − N(t−1)``;
-    ``v0`` a float64 scalar tensor."""
+def first_layer_steps(c: Tensor, prev: Tensor, t0: Tensor, v0: Tensor, steps: int,
+                      strict: bool) -> tuple[Tensor, Tensor]:
+    """Steps ``t0 + 1 … t0 + steps`` of layer 1 with reset by subtraction (ϑ = 1) for constant
+    currents ``c[M]`` (float32): ``(spikes [steps, M] float32, N(t0 + steps) [M] float64)``,
+    from ``N(t) = clip(⌊t·c + v0⌋, 0, t)`` (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``)
+    in float64, ``s(t) = N(t) − N(t−1)``; ``prev`` is ``N(t0)``, ``t0`` and ``v0`` float64
+    scalar tensors (``t0 + j`` is a whole number, exact)."""
     c64 = c.to(torch.float64)
     if not strict:  # ⌊t·c + v0⌋ ≥ 0 for c ≥ 0: clip c below once, not N(t) each step
         c64 = torch.clamp(c64, min=0.0)
-    prev = torch.zeros_like(c64)
-    steps = []
-    for t in range(1, timesteps + 1):
-        n = c64 * float(t) + v0
-        n = (torch.clamp(torch.ceil(n) - 1.0, min=0.0, max=float(t)) if strict
-             else torch.clamp(torch.floor(n), max=float(t)))  # v0 near 1 can round to t + 1
-        steps.append((n - prev).to(torch.float32))
+    out = []
+    for j in range(1, steps + 1):
+        t = t0 + float(j)
+        n = c64 * t + v0
+        n = (torch.minimum(torch.clamp(torch.ceil(n) - 1.0, min=0.0), t) if strict
+             else torch.minimum(torch.floor(n), t))  # v0 near 1 can round to t + 1
+        out.append((n - prev).to(torch.float32))
         prev = n
-    return torch.stack(steps), prev.to(torch.float32)
+    return torch.stack(out), prev
 
 
-def if_steps(current: Tensor, threshold: Tensor, start: Tensor, strict: bool, subtract: bool,
-             trains: bool) -> tuple[Tensor | None, Tensor]:
-    """IF neurons driven by ``current[T, M]``: ``(spikes [T, M] float32 or None when not
-    ``trains``, counts [M] float32)``; the recurrence of :func:`rivc.runtime.simulate.if_layer`
-    with ``threshold`` ϑ and ``start`` v0·ϑ as scalar tensors of the current's dtype."""
-    v = torch.zeros_like(current[0]) + start
-    count = torch.zeros(current.shape[1:], dtype=torch.float32, device=current.device)
-    steps = []
+def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, strict: bool,
+             subtract: bool, trains: bool) -> tuple[Tensor | None, Tensor, Tensor]:
+    """IF neurons driven by ``current[steps, M]`` from membranes ``v[M]`` and spike counts
+    ``count[M]`` (float32): ``(spikes [steps, M] float32 or None when not ``trains``, counts,
+    membranes)``; the recurrence of :func:`rivc.runtime.simulate.if_layer` in ``v``'s dtype
+    (a float32 current enters a float64 membrane exactly), ``threshold`` ϑ a scalar tensor of
+    that dtype."""
+    out = []
     for t in range(current.shape[0]):
         v = v + current[t]
         s = (v > threshold) if strict else (v >= threshold)
-        s = s.to(current.dtype)
+        s = s.to(v.dtype)
         v = v - s * threshold if subtract else v * (1.0 - s)
         s32 = s.to(torch.float32)
         count = count + s32
         if trains:
-            steps.append(s32)
-    return (torch.stack(steps) if trains else None), count
+            out.append(s32)
+    return (torch.stack(out) if trains else None), count, v
+
+
+def blocks(timesteps: int) -> list[tuple[int, int]]:
+    """``(first step, steps)`` of the kernel calls over ``timesteps`` steps: one call up to
+    :data:`MAX_UNROLL`, otherwise equal blocks of at most that many (the last one shorter
+    where they do not divide T; T = 255 is five blocks of 51)."""
+    n = -(-timesteps // MAX_UNROLL)
+    size = -(-timesteps // n)
+    return [(t0, min(size, timesteps - t0)) for t0 in range(0, timesteps, size)]
 
 
 _scalars: dict[tuple, Tensor] = {}
@@ -166,20 +183,25 @@ def _kernel(fn: Callable, key: tuple) -> Callable:
     return _compiled[key]
 
 
-def _call(fn: Callable, flat: Tensor, scalars: tuple[Tensor, ...], *consts):
-    """``fn(flat, *scalars, *consts)`` compiled, the last dimension of ``flat`` dynamic (one
-    kernel for every batch size); ``None`` after a failed compile (warned once), for the
-    caller's eager code. Numbers go in as scalar tensors (``scalars``): a Python float
-    argument becomes a symbolic input, and torch 2.13's FX graph cache then hands one
-    compiled graph out for another float value (wrong spikes; seen with ϑ = 3 then 255)."""
+def _call(fn: Callable, flat: Tensor, tensors: tuple[Tensor, ...], *consts):
+    """``fn(flat, *tensors, *consts)`` compiled, the last dimension of ``flat`` and of every
+    1-d tensor in ``tensors`` dynamic (one kernel for every batch size); ``None`` after a
+    failed compile (warned once), for the caller's eager code. Numbers go in as scalar
+    tensors: a Python float argument becomes a symbolic input, and torch 2.13's FX graph
+    cache then hands one compiled graph out for another float value (wrong spikes; seen with
+    ϑ = 3 then 255)."""
     if _state["failed"]:
         return None
     torch._dynamo.maybe_mark_dynamic(flat, flat.dim() - 1)
+    for t in tensors:
+        if t.dim() == 1:
+            torch._dynamo.maybe_mark_dynamic(t, 0)
     large = flat.shape[-1] >= PARALLEL_MIN
-    key = (fn.__name__, flat.dtype, flat.device.type, large, tuple(flat.shape[:-1]), *consts)
+    key = (fn.__name__, flat.dtype, flat.device.type, large, tuple(flat.shape[:-1]),
+           *(t.dtype for t in tensors), *consts)
     try:
         with _lock:
-            return _kernel(fn, key)(flat, *scalars, *consts)
+            return _kernel(fn, key)(flat, *tensors, *consts)
     except Exception as err:  # noqa: BLE001 - any compiler failure falls back to eager
         if not _state["failed"]:
             _state["failed"] = True
@@ -208,32 +230,49 @@ class _MemoryOrder:
 
 def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
                          ) -> tuple[Tensor, Tensor] | None:
-    """:func:`first_layer_steps` compiled, on ``c`` of any shape: ``(spikes [T, *c.shape],
-    counts [*c.shape])``; ``None`` if the compile failed, or for fewer than
-    :data:`FIRST_MIN` currents (the eager closed form is a handful of calls, cheaper than a
-    compiled call's entry)."""
+    """:func:`first_layer_steps` compiled, on ``c`` of any shape, over the T steps in
+    :func:`blocks`: ``(spikes [T, *c.shape], counts [*c.shape])``; ``None`` if the compile
+    failed, or for fewer than :data:`FIRST_MIN` currents (the eager closed form is a handful
+    of calls, cheaper than a compiled call's entry)."""
     if c.numel() < FIRST_MIN:
         return None
     order = _MemoryOrder(c, 0)
-    out = _call(first_layer_steps, order.flat, (_scalar(v0, torch.float64, c.device),),
-                timesteps, strict)
-    if out is None:
-        return None
-    spikes, counts = out
-    return order.restore(spikes, 1), order.restore(counts, 0)
+    prev = torch.zeros(order.flat.shape, dtype=torch.float64, device=c.device)
+    v0_ = _scalar(v0, torch.float64, c.device)
+    parts = []
+    for t0, steps in blocks(timesteps):
+        t0_ = _scalar(float(t0), torch.float64, c.device)
+        out = _call(first_layer_steps, order.flat, (prev, t0_, v0_), steps, strict)
+        if out is None:
+            return None
+        spikes, prev = out
+        parts.append(spikes)
+    spikes = parts[0] if len(parts) == 1 else torch.cat(parts)
+    return order.restore(spikes, 1), order.restore(prev.to(torch.float32), 0)
 
 
 def compiled_if(current: Tensor, threshold: float, v0: float, strict: bool, subtract: bool,
-                trains: bool) -> tuple[Tensor | None, Tensor] | None:
-    """:func:`if_steps` compiled, on ``current[T, ...]`` of any shape; ``None`` if the compile
-    failed, or for fewer than :data:`IF_MIN` neurons × observations."""
-    if current[0].numel() < IF_MIN:
+                trains: bool, membrane: torch.dtype | None = None
+                ) -> tuple[Tensor | None, Tensor] | None:
+    """:func:`if_steps` compiled, on ``current[T, ...]`` of any shape, over the T steps in
+    :func:`blocks`, the membrane in ``membrane`` (default: the current's dtype); ``None`` if
+    the compile failed, or for fewer than :data:`IF_MIN` neurons × observations and
+    :data:`IF_MIN_STEPS` timesteps."""
+    if current[0].numel() < IF_MIN and current.shape[0] < IF_MIN_STEPS:
         return None
-    scalars = (_scalar(threshold, current.dtype, current.device),
-               _scalar(threshold * v0, current.dtype, current.device))
+    membrane = membrane or current.dtype
     order = _MemoryOrder(current, 1)
-    out = _call(if_steps, order.flat, scalars, strict, subtract, trains)
-    if out is None:
-        return None
-    spikes, counts = out
-    return (None if spikes is None else order.restore(spikes, 1)), order.restore(counts, 0)
+    flat = order.flat
+    v = torch.full(flat.shape[1:], threshold * v0, dtype=membrane, device=current.device)
+    count = torch.zeros(flat.shape[1:], dtype=torch.float32, device=current.device)
+    theta = _scalar(threshold, membrane, current.device)
+    parts = []
+    for t0, steps in blocks(current.shape[0]):
+        out = _call(if_steps, flat[t0 : t0 + steps], (v, count, theta), strict, subtract,
+                    trains)
+        if out is None:
+            return None
+        spikes, count, v = out
+        parts.append(spikes)
+    spikes = None if not trains else parts[0] if len(parts) == 1 else torch.cat(parts)
+    return (None if spikes is None else order.restore(spikes, 1)), order.restore(count, 0)

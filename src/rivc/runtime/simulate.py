@@ -18,7 +18,9 @@ How it is computed, and why it is exact:
   ``round((2^k − 1)·clip(c, 0, 1))`` (up to round-half-to-even at exact half-way currents).
 - Layers l ≥ 2 are simulated in the grid's integer units (weights ``n_l·Q``, threshold ``n_l``,
   σ a whole number), in float32 where every value is an integer (or half-integer) below 2^22
-  and float64 otherwise, so ``>`` and ``≥`` at ties are decided exactly, as on a chip.
+  and float64 otherwise, so ``>`` and ``≥`` at ties are decided exactly, as on a chip. The
+  matmul / convolution runs in float32 whenever one step's current is exact in it, also
+  when the membrane (T such currents) needs float64: 8-bit nets at T = 255.
 - Time is folded into the batch: each layer's input currents for all timesteps come from one
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
@@ -149,14 +151,16 @@ def first_layer_spikes(c: Tensor, timesteps: int, neuron: str | IFNeuron) -> tup
     return spikes, n[-1]
 
 
-def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron) -> Tensor:
-    """Spike trains ``[T, ...]`` of IF neurons driven by ``current[t]`` (Eq. 16–17).
+def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron,
+             membrane: torch.dtype | None = None) -> Tensor:
+    """Spike trains ``[T, ...]`` (float32) of IF neurons driven by ``current[t]`` (Eq. 16–17),
+    the membrane in ``membrane`` (default: the current's dtype).
 
     Each step is three in-place operations on the whole layer: integrate, compare into the
     spike buffer, reset (``v − ϑ·s`` and ``v·(1 − s)`` are exact for ``s`` in {0, 1})."""
     rule = _rule(neuron)
-    spikes = torch.empty_like(current)
-    v = torch.full_like(current[0], threshold * rule.v0)
+    spikes = torch.empty_like(current, dtype=torch.float32)
+    v = torch.full_like(current[0], threshold * rule.v0, dtype=membrane or current.dtype)
     fire = torch.gt if rule.strict else torch.ge
     zero_reset = rule.reset != "subtract"
     ones, keep = (torch.ones_like(v), torch.empty_like(v)) if zero_reset else (None, None)
@@ -171,8 +175,26 @@ def if_layer(current: Tensor, threshold: float, neuron: str | IFNeuron) -> Tenso
 
 
 def _hidden_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
-    bound = snn.sigma * layer.fan_in * float(layer.weight.abs().max()) * snn.timesteps
+    """The dtype of layer ``layer``'s membrane: float32 where every value it can reach over the
+    T steps, ``T·σ·n·max|W|`` plus ϑ, is a whole number below 2^22, float64 otherwise."""
+    bound = _current_bound(snn, layer) * snn.timesteps
     if layer.grid == 1 or bound + layer.grid < _EXACT_F32:
+        return torch.float32
+    return torch.float64
+
+
+def _current_bound(snn: SNN, layer: SNNLayer) -> float:
+    """The largest magnitude of one step's input current ``σ·W·s`` (spikes ``s`` in {0, 1})."""
+    return snn.sigma * layer.fan_in * float(layer.weight.abs().max())
+
+
+def _product_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
+    """The dtype of layer ``layer``'s matmul / convolution: float32 wherever one step's
+    current, a sum of whole numbers below 2^22 in every partial sum, is exact in it — also
+    when the membrane, which sums T of them, needs float64 (8-bit nets at T = 255). The
+    current then enters the float64 membrane unchanged, and the float32 product runs on
+    oneDNN, several times faster than a float64 one."""
+    if _hidden_dtype(snn, layer) == torch.float32 or _current_bound(snn, layer) < _EXACT_F32:
         return torch.float32
     return torch.float64
 
@@ -193,14 +215,17 @@ class Derived:
     first: Tensor
     hidden: tuple[Tensor, ...]
     out: Tensor
+    membrane: tuple[torch.dtype, ...] = ()
+    """Each hidden layer's membrane dtype (its weight's dtype is that of its product)."""
 
 
 def derive(snn: SNN) -> Derived:
     first = snn.layers[0]
-    hidden = tuple(_layout(la, (snn.sigma * la.weight).to(_hidden_dtype(snn, la)))
+    hidden = tuple(_layout(la, (snn.sigma * la.weight).to(_product_dtype(snn, la)))
                    for la in snn.layers[1:-1])
     return Derived(first=first.weight / first.grid, hidden=hidden,
-                   out=snn.layers[-1].weight.to(torch.float64))
+                   out=snn.layers[-1].weight.to(torch.float64),
+                   membrane=tuple(_hidden_dtype(snn, la) for la in snn.layers[1:-1]))
 
 
 CHUNK_ELEMENTS = 2**21
@@ -228,7 +253,7 @@ def chunk_size(snn: SNN, obs_shape: tuple[int, ...]) -> int:
 def simulate(snn: SNN, obs: Tensor) -> SimResult:
     """Run ``snn`` on a batch of observations ``obs[N, ...]`` for ``snn.timesteps`` steps."""
     obs = torch.as_tensor(obs)
-    fast = kernels.use_compiled(snn.timesteps)  # the same numbers, one pass per layer
+    fast = kernels.use_compiled()  # the same numbers, one pass per layer
     start = time.perf_counter()
     size = chunk_size(snn, tuple(obs.shape[1:])) if len(obs) > 1 else 1
     if len(obs) <= size:
@@ -256,18 +281,19 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count.contiguous()]
     batch = x.shape[0]
-    hidden = list(zip(snn.layers[1:-1], d.hidden))
-    for i, (layer, w) in enumerate(hidden):
+    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane))
+    for i, (layer, w, membrane) in enumerate(hidden):
         flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
         current = _apply(layer, flat, w)
         current = current.reshape(T, batch, *current.shape[1:])
         done = (kernels.compiled_if(current, float(layer.grid), rule.v0, rule.strict,
-                                    rule.reset == "subtract", trains=i < len(hidden) - 1)
+                                    rule.reset == "subtract", trains=i < len(hidden) - 1,
+                                    membrane=membrane)
                 if fast else None)
         if done is not None:
             spikes, count = done
         else:
-            spikes = if_layer(current, float(layer.grid), rule).to(torch.float32)
+            spikes = if_layer(current, float(layer.grid), rule, membrane)
             count = spikes.sum(0)
         counts.append(count.contiguous())  # whatever layout the layer ran in
     out = snn.layers[-1]
