@@ -1,7 +1,8 @@
 """The SNN simulator against rivc 0.2's, the hoist floor, and (when installed) its peers.
 
-Contenders, per network and batch size, on the same converted SNN (4-bit, T = 15, rate-exact)
-and the same inputs:
+Contenders, per network and batch size, on the same converted SNN (4-bit, T = 15, rate-exact;
+``--bits 8`` for T = 255, where the membranes need float64 and the kernels run in blocks) and
+the same inputs:
 
 - ``v0.2``: rivc 0.2's simulator (kept below as the baseline): layer 1's closed form as
   several [T, N, ...] float64 tensors then ``diff``; derived weights recomputed every call;
@@ -29,7 +30,7 @@ Contenders are interleaved over ``--rounds`` rounds; medians (ms per call), rang
 to the best peer and to the floor. Every contender's output is checked to be rivc's, bit for
 bit.
 
-    python benchmarks/snn_sim.py [--rounds 5] [--threads N]
+    python benchmarks/snn_sim.py [--rounds 5] [--threads N] [--bits 4]
 """
 
 from __future__ import annotations
@@ -217,13 +218,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--bits", type=int, default=4, choices=range(2, 9), metavar="{2..8}",
+                    help="weight/activation bits of the nets: T = 2^bits − 1 [default: 4]")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cases = [
-        ("MLP 4-256-256-2", mlp(4, (256, 256), 2, bits=4), (4,), (1, 1024)),
-        ("paper CNN", cnn((3, 84, 84), 5, bits=4, input_scale=1 / 255), (3, 84, 84), (1, 64)),
+        ("MLP 4-256-256-2", mlp(4, (256, 256), 2, bits=args.bits), (4,), (1, 1024)),
+        ("paper CNN", cnn((3, 84, 84), 5, bits=args.bits, input_scale=1 / 255), (3, 84, 84),
+         (1, 64)),
     ]
     found = peers()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); peers installed: "

@@ -154,8 +154,11 @@ def figure_bits(grid: Grid, presets: list[str], path: Path) -> list[str]:
                 ys.append(m)
                 err.append((m - lo, hi - m))
             if xs:
+                seeds = sorted({grid.seeds(p, _bits_group(bit_variant(k, profile)[0]))
+                                for k in BITS} - {0})
+                n = "–".join(str(v) for v in (seeds[0], seeds[-1])[: 1 + (len(seeds) > 1)])
                 ax.errorbar(xs, ys, yerr=np.asarray(err).T, marker="o", capsize=3,
-                            label=profile)
+                            label=f"{profile} (n={n} seeds)")
         ax.set_title(p, fontsize=10)
         ax.set_xlabel("k (weight and activation bits)")
         ax.set_ylabel("final SNN reward (95% CI)")
@@ -294,23 +297,34 @@ def agreement_claims(grid: Grid, preset: str) -> tuple[list[Claim], list[dict]]:
 
 
 def bits_claim(grid: Grid, preset: str, profile: str) -> list[Claim]:
+    """"bits 4 ≈ 8 > 2 > 16 > 32" on ``profile``: the order of the mean final rewards, each
+    with its 95% bootstrap interval and seeds, and a two-sided Mann–Whitney U of 4 against 8
+    bits (≈: no significant difference at 5%). Reproduced when 4 and 8 are the best two, not
+    significantly different, and the rest come in the paper's order; partly when 4 and 8 are
+    the best two."""
     from rivc.experiments.suites import bit_variant
 
-    means = {}
+    finals = {}
     for k in BITS:
         runs = grid.curves(preset).get(_bits_group(bit_variant(k, profile)[0]))
         if runs:
-            means[k] = float(np.mean([stats.final_reward(r) for r in runs]))
-    if len(means) < len(BITS):
+            finals[k] = [stats.final_reward(r) for r in runs]
+    if len(finals) < len(BITS):
         return []
-    order = sorted(means, key=means.get, reverse=True)
-    ours = " > ".join(f"{k} ({means[k]:.0f})" for k in order)
+    ci = {k: stats.bootstrap_ci(v) for k, v in finals.items()}
+    order = sorted(finals, key=lambda k: ci[k][0], reverse=True)
+    test = stats.compare(finals[4], finals[8])
+    p = test["p_value"]
+    ours = " > ".join(f"{k}: {ci[k][0]:.0f} [{ci[k][1]:.0f}, {ci[k][2]:.0f}] (n={len(finals[k])})"
+                      for k in order) + f"; 4 vs 8 bits: U = {test['statistic']:.1f}, p = {p:.3g}"
     best_two = set(order[:2]) == {4, 8}
-    tail = order[2:] == [2, 16, 32]
-    verdict = "reproduced" if best_two and tail else "partly" if best_two else "not"
-    why = "" if verdict == "reproduced" else (
-        "4 and 8 bits are best, the rest differ in order" if best_two else
-        f"best are {order[0]} and {order[1]} bits")
+    same = not (p < 0.05)  # NaN (one seed) is no evidence of a difference
+    verdict = ("reproduced" if best_two and same and order[2:] == [2, 16, 32]
+               else "partly" if best_two else "not")
+    why = ("" if verdict == "reproduced" else
+           f"best are {order[0]} and {order[1]} bits" if not best_two else
+           f"4 and 8 bits differ (p = {p:.3g})" if not same else
+           "4 and 8 bits are best, the rest differ in order")
     return [Claim(f"{preset}, {profile}: bits 4 ≈ 8 > 2 > 16 > 32", ours, verdict, why)]
 
 

@@ -1,0 +1,49 @@
+"""The reproduction report's bit-sweep claim (Fig. 9) on grids whose numbers are worked out
+by hand."""
+
+from pathlib import Path
+
+from rivc.experiments.report import Grid, bits_claim
+
+PRESET = "cartpole-quick"
+
+
+def _grid(finals: dict[int, list[float]], profile: str = "ideal") -> Grid:
+    """A grid whose run of k bits, seed i, ends at ``finals[k][i]`` (five iterations of it)."""
+    groups = {}
+    for k, values in finals.items():
+        group = "rivc" if (k, profile) == (4, "ideal") else f"rivc__k{k}-{profile}"
+        if profile == "cap8" and k <= 8:
+            group = "rivc" if k == 4 else f"rivc__k{k}-ideal"
+        groups[group] = {i: [{"reward_mean": v}] * 5 for i, v in enumerate(values)}
+    return Grid(Path("."), {PRESET: groups})
+
+
+PAPER_ORDER = {4: [50, 52, 48, 51, 49], 8: [50, 49, 52, 48, 51], 2: [30, 31, 29, 30, 30],
+               16: [20, 21, 19, 20, 20], 32: [10, 11, 9, 10, 10]}
+
+
+def test_the_papers_order_with_4_and_8_bits_alike_is_reproduced():
+    (claim,) = bits_claim(_grid(PAPER_ORDER), PRESET, "ideal")
+    assert claim.verdict == "reproduced" and claim.why == ""
+    # the same five values at 4 and 8 bits: U = 25/2 by hand, p = 1
+    assert claim.ours.endswith("4 vs 8 bits: U = 12.5, p = 1")
+    assert claim.ours.startswith("4: 50 [") and "(n=5)" in claim.ours
+    assert claim.ours.index("2: 30") < claim.ours.index("16: 20") < claim.ours.index("32: 10")
+
+
+def test_4_bits_significantly_above_8_bits_is_only_partly():
+    finals = {**PAPER_ORDER, 4: [60, 61, 62, 63, 64], 8: [40, 41, 42, 43, 44]}
+    (claim,) = bits_claim(_grid(finals), PRESET, "ideal")
+    # every 4-bit run above every 8-bit run: U = 25, exact two-sided p = 2/C(10, 5) = 2/252
+    assert claim.verdict == "partly" and claim.why == "4 and 8 bits differ (p = 0.00794)"
+    assert claim.ours.endswith("U = 25.0, p = 0.00794")
+
+
+def test_another_best_pair_is_not_reproduced_and_a_missing_k_gives_no_claim():
+    finals = {**PAPER_ORDER, 2: [70, 71, 72, 73, 74]}
+    (claim,) = bits_claim(_grid(finals, "cap8"), PRESET, "cap8")
+    assert claim.verdict == "not" and claim.why == "best are 2 and 4 bits"
+    assert claim.claim == f"{PRESET}, cap8: bits 4 ≈ 8 > 2 > 16 > 32"
+    assert bits_claim(_grid({k: v for k, v in PAPER_ORDER.items() if k != 32}), PRESET,
+                      "ideal") == []
