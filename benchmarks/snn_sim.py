@@ -30,7 +30,8 @@ Contenders are interleaved over ``--rounds`` rounds; medians (ms per call), rang
 to the best peer and to the floor. Every contender's output is checked to be rivc's, bit for
 bit.
 
-    python benchmarks/snn_sim.py [--rounds 5] [--threads N] [--bits 4]
+    python benchmarks/snn_sim.py [--rounds 5] [--threads N] [--bits 4] [--mlp-batches 1 1024]
+        [--cnn-batches 1 64]
 """
 
 from __future__ import annotations
@@ -220,14 +221,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--bits", type=int, default=4, choices=range(2, 9), metavar="{2..8}",
                     help="weight/activation bits of the nets: T = 2^bits − 1 [default: 4]")
+    ap.add_argument("--mlp-batches", type=int, nargs="+", default=[1, 1024], metavar="B")
+    ap.add_argument("--cnn-batches", type=int, nargs="+", default=[1, 64], metavar="B",
+                    help="batch sizes of the paper CNN [default: 1 64]; at --bits 8 (T = 255) "
+                         "each call is 17× the work of T = 15")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cases = [
-        ("MLP 4-256-256-2", mlp(4, (256, 256), 2, bits=args.bits), (4,), (1, 1024)),
+        ("MLP 4-256-256-2", mlp(4, (256, 256), 2, bits=args.bits), (4,), args.mlp_batches),
         ("paper CNN", cnn((3, 84, 84), 5, bits=args.bits, input_scale=1 / 255), (3, 84, 84),
-         (1, 64)),
+         args.cnn_batches),
     ]
     found = peers()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); peers installed: "
