@@ -3,17 +3,19 @@ simulation time, on the device and on the CPU in the same run.
 
 - update step: ``fit_targets`` (the learner's own loop: noisy Q(W), forward, TD loss, backward,
   Adam), eager (``compile off``) and compiled (``compile on``, :mod:`rivc.learn.fused`), on
-  the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, 4-bit, for ``--steps``
-  steps after a warm-up, on random data;
-- SNN simulation: the converted SNN of each net (rate-exact, T = 15), ms per call at batch 1
-  and at a large batch (1024 MLP / 64 CNN), with the neuron dynamics eager (``compile off``)
-  and compiled (``compile on``, :mod:`rivc.runtime.kernels`); the spike counts of every
-  device and setting are checked equal to the eager CPU ones (exact arithmetic: no TF32).
+  the CartPole MLP 4-256-256-2 and the paper CNN (84×84×3), B = 32, k = ``--bits`` (4), for
+  ``--steps`` steps after a warm-up, on random data;
+- SNN simulation: the converted SNN of each net (rate-exact, T = 2^k − 1: 15 by default), ms
+  per call at batch 1 and at a large batch (1024 MLP / 64 CNN), with the neuron dynamics
+  eager (``compile off``) and compiled (``compile on``, :mod:`rivc.runtime.kernels`); the
+  spike counts of every device and setting are checked equal to the eager CPU ones (exact
+  arithmetic: no TF32). ``--bits 8`` is for a GPU: on a 2-core CPU its CNN at batch 64 takes
+  minutes.
 
 Device and CPU are timed alternately over ``--rounds`` rounds; medians, and the device/CPU
 ratio. Under 5 minutes on a GPU machine with the defaults.
 
-    python benchmarks/gpu.py [--device cuda] [--rounds 3] [--steps 300]
+    python benchmarks/gpu.py [--device cuda] [--rounds 3] [--steps 300] [--bits 4]
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from rivc.learn.nets import cnn, mlp
 from rivc.runtime import kernels
 
 
-def nets():
+def nets(bits: int = 4):
     torch.manual_seed(0)
-    return {"MLP 4-256-256-2": (mlp(4, (256, 256), 2, bits=4), (4,), 1024),
-            "paper CNN": (cnn((3, 84, 84), 7, bits=4, input_scale=1 / 255), (3, 84, 84), 64)}
+    return {"MLP 4-256-256-2": (mlp(4, (256, 256), 2, bits=bits), (4,), 1024),
+            "paper CNN": (cnn((3, 84, 84), 7, bits=bits, input_scale=1 / 255), (3, 84, 84),
+                          64)}
 
 
 def _sync(device: torch.device) -> None:
@@ -89,6 +92,9 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--bits", type=int, default=4, choices=range(2, 9), metavar="{2..8}",
+                    help="bits of the nets; 8 gives T = 255 (float64 membranes, the kernels "
+                         "in blocks), about 17x the simulation work [default: 4]")
     args = ap.parse_args()
     devices = [torch.device(args.device)] + ([torch.device("cpu")]
                                              if args.device != "cpu" else [])
@@ -97,7 +103,7 @@ def main() -> None:
                                           if torch.cuda.is_available() else ""))
     results: dict[tuple, list[float]] = {}
     for _ in range(args.rounds):
-        for name, (net, shape, big) in nets().items():
+        for name, (net, shape, big) in nets(args.bits).items():
             snn = convert(net)
             for d in devices:
                 steps = args.steps if name.startswith("MLP") or d.type != "cpu" else 30
