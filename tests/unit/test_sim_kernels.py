@@ -273,6 +273,40 @@ def test_an_8_bit_net_convolves_in_float32_and_integrates_in_float64(compile_on,
         kernels.set_compile(setting)
         got[setting] = S.simulate(snn, obs)
     monkeypatch.setattr(S, "_product_dtype", S._hidden_dtype)  # the old all-float64 path
+    monkeypatch.setattr(S, "_split_shift", lambda snn, layer: 0)
+    wide = SNN.from_parts(*snn.to_parts())
+    assert [w.dtype for w in wide.derived.hidden] == [torch.float64] * 2
+    want = S.simulate(wide, obs)
+    assert sum(float(c.sum()) for c in want.counts[1:]) > 0
+    assert _same(got["on"], want) and _same(got["off"], want)
+
+
+def test_16_bit_weights_split_in_two_exact_float32_products(compile_on, monkeypatch):
+    """One step's current of a 16-bit net overflows float32's exact integers; σW = H·2^s + L
+    gives two float32 products whose float64 sum is the float64 product exactly."""
+    from rivc.runtime.snn import SNN
+
+    torch.manual_seed(16)
+    net = cnn((3, 20, 20), 4, bits=16, convs=((8, 5, 2, 1), (16, 3, 1, 0)), hidden=(48,),
+              input_scale=1 / 255)
+    obs = torch.randint(0, 256, (5, 3, 20, 20)).to(torch.uint8)
+    snn = convert(net, timesteps=63)
+    conv2, fc = snn.layers[1], snn.layers[2]
+    assert conv2.grid == 65535 and float(conv2.weight.abs().max()) > 2**14
+    # by hand for the FC layer (n = 16·7·7 = 784): s = 6 is the least with
+    # 784·2^(s−1) < 2^22 and 784·(max|W|/2^s + ½) < 2^22
+    big = float(fc.weight.abs().max())
+    want_s = next(s for s in range(1, 32) if 784 * 2 ** (s - 1) < 2**22
+                  and 784 * (big / 2**s + 0.5) < 2**22)
+    d = snn.derived
+    assert d.shift[1] == want_s and all(s > 0 for s in d.shift)
+    assert [w.dtype for w in d.hidden] == [torch.float32] * 2
+    assert d.hidden[1].shape == (2 * 48, 784)
+    got = {}
+    for setting in ("on", "off"):
+        kernels.set_compile(setting)
+        got[setting] = S.simulate(snn, obs)
+    monkeypatch.setattr(S, "_split_shift", lambda snn, layer: 0)  # one float64 product
     wide = SNN.from_parts(*snn.to_parts())
     assert [w.dtype for w in wide.derived.hidden] == [torch.float64] * 2
     want = S.simulate(wide, obs)

@@ -20,7 +20,8 @@ How it is computed, and why it is exact:
   σ a whole number), in float32 where every value is an integer (or half-integer) below 2^22
   and float64 otherwise, so ``>`` and ``≥`` at ties are decided exactly, as on a chip. The
   matmul / convolution runs in float32 whenever one step's current is exact in it, also
-  when the membrane (T such currents) needs float64: 8-bit nets at T = 255.
+  when the membrane (T such currents) needs float64: 8-bit nets at T = 255. Larger integer
+  weights (16 bits) are split in two float32 products whose float64 sum is exact.
 - Time is folded into the batch: each layer's input currents for all timesteps come from one
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
@@ -199,6 +200,32 @@ def _product_dtype(snn: SNN, layer: SNNLayer) -> torch.dtype:
     return torch.float64
 
 
+def _split_shift(snn: SNN, layer: SNNLayer) -> int:
+    """0, or the ``s`` of an exact two-part float32 product for a layer whose one-step current
+    is too large for float32 (16-bit weights): ``σW = H·2^s + L`` with ``H = round(σW/2^s)``,
+    ``|L| ≤ 2^(s−1)``, both products' partial sums whole numbers below 2^22, so that
+    ``(s_{l−1}·H)·2^s + s_{l−1}·L``, summed in float64, is the float64 product exactly — two
+    float32 products on oneDNN are several times faster than one float64 product."""
+    if layer.grid == 1 or _product_dtype(snn, layer) == torch.float32:
+        return 0
+    n, big = layer.fan_in, snn.sigma * float(layer.weight.abs().max())
+    for shift in range(1, 32):
+        if n * 2.0 ** (shift - 1) < _EXACT_F32 and n * (big / 2.0**shift + 0.5) < _EXACT_F32:
+            return shift
+    return 0
+
+
+def _hidden_weight(snn: SNN, layer: SNNLayer) -> Tensor:
+    """σ·W as the simulator multiplies it: in the product's dtype, or ``[H; L]`` stacked along
+    the outputs in float32 for a split layer (:func:`_split_shift`)."""
+    w = snn.sigma * layer.weight
+    shift = _split_shift(snn, layer)
+    if shift:
+        high = torch.round(w / 2.0**shift)
+        return _layout(layer, torch.cat([high, w - high * 2.0**shift]).to(torch.float32))
+    return _layout(layer, w.to(_product_dtype(snn, layer)))
+
+
 def _layout(layer: SNNLayer, weight: Tensor) -> Tensor:
     """Hidden convolutions run channels-last (oneDNN's native layout: 15–20% faster on the
     T-folded spike trains here). Their sums are of whole numbers, exact in any order, so the
@@ -217,15 +244,18 @@ class Derived:
     out: Tensor
     membrane: tuple[torch.dtype, ...] = ()
     """Each hidden layer's membrane dtype (its weight's dtype is that of its product)."""
+    shift: tuple[int, ...] = ()
+    """Each hidden layer's :func:`_split_shift` (0: one product)."""
 
 
 def derive(snn: SNN) -> Derived:
     first = snn.layers[0]
-    hidden = tuple(_layout(la, (snn.sigma * la.weight).to(_product_dtype(snn, la)))
-                   for la in snn.layers[1:-1])
-    return Derived(first=first.weight / first.grid, hidden=hidden,
+    hidden = snn.layers[1:-1]
+    return Derived(first=first.weight / first.grid,
+                   hidden=tuple(_hidden_weight(snn, la) for la in hidden),
                    out=snn.layers[-1].weight.to(torch.float64),
-                   membrane=tuple(_hidden_dtype(snn, la) for la in snn.layers[1:-1]))
+                   membrane=tuple(_hidden_dtype(snn, la) for la in hidden),
+                   shift=tuple(_split_shift(snn, la) for la in hidden))
 
 
 CHUNK_ELEMENTS = 2**21
@@ -281,10 +311,14 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count.contiguous()]
     batch = x.shape[0]
-    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane))
-    for i, (layer, w, membrane) in enumerate(hidden):
+    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift))
+    for i, (layer, w, membrane, shift) in enumerate(hidden):
         flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
         current = _apply(layer, flat, w)
+        if shift:  # H·2^s + L, exact in float64 (see _split_shift)
+            k = current.shape[1] // 2
+            current = torch.add(current[:, k:].double(), current[:, :k].double(),
+                                alpha=2.0**shift)
         current = current.reshape(T, batch, *current.shape[1:])
         done = (kernels.compiled_if(current, float(layer.grid), rule.v0, rule.strict,
                                     rule.reset == "subtract", trains=i < len(hidden) - 1,
