@@ -16,6 +16,7 @@ Device and CPU are timed alternately over ``--rounds`` rounds; medians, and the 
 ratio. Under 5 minutes on a GPU machine with the defaults.
 
     python benchmarks/gpu.py [--device cuda] [--rounds 3] [--steps 300] [--bits 4]
+        [--cudnn-benchmark]
 """
 
 from __future__ import annotations
@@ -95,7 +96,11 @@ def main() -> None:
     ap.add_argument("--bits", type=int, default=4, choices=range(2, 9), metavar="{2..8}",
                     help="bits of the nets; 8 gives T = 255 (float64 membranes, the kernels "
                          "in blocks), about 17x the simulation work [default: 4]")
+    ap.add_argument("--cudnn-benchmark", action="store_true",
+                    help="let cuDNN pick its fastest convolution algorithms (FFT, Winograd), "
+                         "then check the spike counts are still the CPU's")
     args = ap.parse_args()
+    torch.backends.cudnn.benchmark = args.cudnn_benchmark
     devices = [torch.device(args.device)] + ([torch.device("cpu")]
                                              if args.device != "cpu" else [])
     print(f"devices: {[str(d) for d in devices]}; torch {torch.__version__}, CPU threads "

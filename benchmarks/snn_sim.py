@@ -111,9 +111,10 @@ def spike_trains(snn, obs):
     x = prepare_input(obs, scale=snn.input_scale)
     spikes, _ = first_layer_spikes(_apply(snn.layers[0], x, d.first), snn.timesteps, "rate-exact")
     trains, T, batch = [spikes], snn.timesteps, x.shape[0]
-    for layer, w in zip(snn.layers[1:-2], d.hidden):
+    for layer, w, membrane in zip(snn.layers[1:-2], d.hidden, d.membrane):
         cur = _apply(layer, spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:]), w)
-        spikes = if_layer(cur.reshape(T, batch, *cur.shape[1:]), float(layer.grid), "rate-exact")
+        spikes = if_layer(cur.reshape(T, batch, *cur.shape[1:]), float(layer.grid), "rate-exact",
+                          membrane)
         trains.append(spikes.to(torch.float32))
     return trains
 

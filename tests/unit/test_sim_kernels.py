@@ -81,7 +81,8 @@ def test_first_layer_kernel_equals_the_closed_form_at_ties(rule, timesteps):
 
 
 def _same(a, b):
-    return torch.equal(a.p, b.p) and all(torch.equal(x, y) for x, y in zip(a.counts, b.counts))
+    return (torch.equal(a.p, b.p) and len(a.counts) == len(b.counts)
+            and all(torch.equal(x, y) for x, y in zip(a.counts, b.counts)))
 
 
 @pytest.mark.parametrize("neuron", ["rate-exact", "paper"])
@@ -180,6 +181,27 @@ def test_on_cuda_the_products_are_full_float32_for_the_simulation():
     assert (conv.fp32_precision, matmul.fp32_precision) == before
     with S.ieee_float32(torch.device("cpu")):
         assert (conv.fp32_precision, matmul.fp32_precision) == before
+
+
+def test_a_reduced_cpu_matmul_precision_does_not_round_the_products():
+    """``torch.set_float32_matmul_precision("medium")`` runs oneDNN's float32 products in
+    bf16 (whole numbers exact up to 256): layer 1's real-valued inputs, 10-bit weights in a
+    float32 product and the 16-bit split's halves would round; the simulation runs them in
+    full float32 and leaves the user's setting as it was (found by review)."""
+    torch.manual_seed(0)
+    nets = [convert(mlp(6, (256, 256), 3, bits=16), timesteps=63),
+            convert(mlp(6, (256, 256), 3, bits=10))]  # T = 255: float32 product, f64 membrane
+    obs = torch.rand(5, 6, generator=torch.Generator().manual_seed(1))
+    want = [S.simulate(snn, obs) for snn in nets]
+    try:
+        torch.set_float32_matmul_precision("medium")
+        # (on a CPU with bf16 units, e.g. AVX512-BF16 or AMX, this rounds the products; on
+        # one without, oneDNN keeps float32 and the test checks only that nothing changed)
+        assert all(_same(S.simulate(snn, obs), ref) for snn, ref in zip(nets, want))
+        assert torch.get_float32_matmul_precision() == "medium"
+        assert torch.backends.mkldnn.matmul.fp32_precision == "bf16"
+    finally:
+        torch.set_float32_matmul_precision("highest")
 
 
 def test_layer_1_with_v0_next_to_one_never_fires_more_than_t():

@@ -71,27 +71,46 @@ def _rule(neuron: str | IFNeuron) -> IFNeuron:
 _PRECISION_LOCK = threading.Lock()
 
 
+_FULL_FLOAT32 = ("ieee", "none")
+
+
+def _reduced_cpu_float32() -> bool:
+    """Whether oneDNN's float32 matmuls or convolutions are set to a reduced precision
+    (``torch.set_float32_matmul_precision("medium")`` makes them bf16: whole numbers exact only
+    up to 256)."""
+    m = torch.backends.mkldnn
+    return (m.matmul.fp32_precision not in _FULL_FLOAT32
+            or m.conv.fp32_precision not in _FULL_FLOAT32)
+
+
 @contextlib.contextmanager
 def ieee_float32(device: torch.device) -> Iterator[None]:
-    """Full float32 products on a CUDA device for the block: cuDNN convolutions default to
-    TF32 there (10-bit mantissa inputs), which would round layer 1's inputs and any hidden
-    weight above 2^11, so the spikes would no longer be the exact ones. The flags are
-    process-wide: the block holds a lock, and restores them on the way out. No-op elsewhere."""
-    if device.type != "cuda":
+    """Full float32 products for the block. On a CUDA device cuDNN convolutions default to
+    TF32 (10-bit mantissa inputs), which would round layer 1's inputs and any hidden weight
+    above 2^11; on the CPU a user's ``torch.set_float32_matmul_precision("medium")`` (or
+    oneDNN's ``fp32_precision = "bf16"``) would round them to 8 bits. Either way the spikes
+    would no longer be the exact ones. The flags are process-wide: the block holds a lock,
+    and restores them on the way out. No-op where the products are full float32 already."""
+    if device.type == "cuda":
+        flags = (torch.backends.cudnn.conv, torch.backends.cuda.matmul)
+    elif device.type == "cpu" and _reduced_cpu_float32():
+        flags = (torch.backends.mkldnn.conv, torch.backends.mkldnn.matmul)
+    else:
         yield
         return
-    conv, matmul = torch.backends.cudnn.conv, torch.backends.cuda.matmul
     with _PRECISION_LOCK:
-        before = (conv.fp32_precision, matmul.fp32_precision)
-        conv.fp32_precision = matmul.fp32_precision = "ieee"
+        before = tuple(f.fp32_precision for f in flags)
+        for f in flags:
+            f.fp32_precision = "ieee"
         try:
             yield
         finally:
-            conv.fp32_precision, matmul.fp32_precision = before
+            for f, value in zip(flags, before):
+                f.fp32_precision = value
 
 
 def _apply(layer: SNNLayer, x: Tensor, weight: Tensor) -> Tensor:
-    if x.is_cuda:  # (the context is not entered on the CPU's hot path)
+    if x.is_cuda or _reduced_cpu_float32():  # (no context on the CPU's usual hot path)
         with ieee_float32(x.device):
             return _product(layer, x, weight)
     return _product(layer, x, weight)
@@ -317,8 +336,7 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
         current = _apply(layer, flat, w)
         if shift:  # H·2^s + L, exact in float64 (see _split_shift)
             k = current.shape[1] // 2
-            current = torch.add(current[:, k:].double(), current[:, :k].double(),
-                                alpha=2.0**shift)
+            current = current[:, :k].double().mul_(2.0**shift).add_(current[:, k:])
         current = current.reshape(T, batch, *current.shape[1:])
         done = (kernels.compiled_if(current, float(layer.grid), rule.v0, rule.strict,
                                     rule.reset == "subtract", trains=i < len(hidden) - 1,
