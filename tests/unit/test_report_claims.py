@@ -47,3 +47,16 @@ def test_another_best_pair_is_not_reproduced_and_a_missing_k_gives_no_claim():
     assert claim.claim == f"{PRESET}, cap8: bits 4 ≈ 8 > 2 > 16 > 32"
     assert bits_claim(_grid({k: v for k, v in PAPER_ORDER.items() if k != 32}), PRESET,
                       "ideal") == []
+
+
+def test_the_bit_sweep_figure_has_both_profiles_and_their_seeds(tmp_path):
+    from rivc.experiments.report import figure_bits
+
+    finals = {**PAPER_ORDER}
+    grid = _grid(finals)
+    cap8 = _grid({16: [5, 6, 7, 8, 9], 32: [1, 2, 3]}, "cap8").runs[PRESET]
+    grid.runs[PRESET].update(cap8)
+    files = figure_bits(grid, [PRESET, "no-such-preset"], tmp_path / "bits")
+    assert sorted(Path(f).suffix for f in files) == [".png", ".svg"]
+    svg = (tmp_path / "bits.svg").read_text()
+    assert "ideal (n=5 seeds)" in svg and "cap8 (n=3–5 seeds)" in svg

@@ -142,23 +142,25 @@ def figure_bits(grid: Grid, presets: list[str], path: Path) -> list[str]:
         return []
     fig, axes = plt.subplots(1, len(presets), figsize=(5 * len(presets), 3.6), squeeze=False)
     for ax, p in zip(axes[0], presets):
-        for profile in BIT_PROFILES:
+        # the profiles share their runs up to 8 bits: offset them so that neither hides
+        for j, profile in enumerate(BIT_PROFILES):
             xs, ys, err = [], [], []
-            for k in BITS:
+            for i, k in enumerate(BITS):
                 group = _bits_group(bit_variant(k, profile)[0])
                 runs = grid.curves(p).get(group)
                 if not runs:
                     continue
                 m, lo, hi = stats.bootstrap_ci([stats.final_reward(r) for r in runs])
-                xs.append(str(k))
+                xs.append(i + 0.08 * (j - (len(BIT_PROFILES) - 1) / 2))
                 ys.append(m)
                 err.append((m - lo, hi - m))
             if xs:
                 seeds = sorted({grid.seeds(p, _bits_group(bit_variant(k, profile)[0]))
                                 for k in BITS} - {0})
                 n = "–".join(str(v) for v in (seeds[0], seeds[-1])[: 1 + (len(seeds) > 1)])
-                ax.errorbar(xs, ys, yerr=np.asarray(err).T, marker="o", capsize=3,
-                            label=f"{profile} (n={n} seeds)")
+                ax.errorbar(xs, ys, yerr=np.asarray(err).T, marker="os"[j % 2], capsize=3,
+                            linestyle="-" if j == 0 else "--", label=f"{profile} (n={n} seeds)")
+        ax.set_xticks(range(len(BITS)), [str(k) for k in BITS])
         ax.set_title(p, fontsize=10)
         ax.set_xlabel("k (weight and activation bits)")
         ax.set_ylabel("final SNN reward (95% CI)")
