@@ -77,7 +77,14 @@ def test_an_episode_matches_the_simulated_task(config, emu):
     env.reset(seed=1)
     moved = [env.step(a) for a in (2, 2, 0, 0)]  # E, E, N, N
     assert moved[-1][4]["goal_pan"] == 8.0 and moved[-1][4]["goal_tilt"] == 8.0
-    assert abs(moved[-1][4]["pan"] - 8.0) < 0.2 and abs(moved[-1][4]["tilt"] - 8.0) < 0.2
+    # The servos arrive in real time (4° is 15 ms at top speed); a loaded machine can read them
+    # on the way, so wait for them here (well inside the 0.3 s watchdog) rather than assume.
+    deadline, angles = time.monotonic() + 0.2, env.unwrapped.read_angles()
+    while time.monotonic() < deadline and not (
+            abs(angles["agent pan"] - 8.0) < 0.2 and abs(angles["agent tilt"] - 8.0) < 0.2):
+        time.sleep(0.005)
+        angles = env.unwrapped.read_angles()
+    assert abs(angles["agent pan"] - 8.0) < 0.2 and abs(angles["agent tilt"] - 8.0) < 0.2, angles
     assert all(-84.0 <= m[1] <= 0.0 for m in moved)
     env.close()
     assert torque(emu) == dict.fromkeys(IDS, 0)
@@ -167,6 +174,21 @@ def test_torque_goes_off_after_a_transaction_cut_short(config, emu):
         bus.port.is_using = True  # what an interrupted txRxPacket leaves behind
     env.emergency_stop()
     assert torque(emu) == dict.fromkeys(IDS, 0)
+    env.close()
+
+
+def test_an_unplugged_adapter_is_a_servo_error_that_names_the_port(config, emu):
+    """The pty going away mid-run is what pulling the USB adapter does: pyserial lets
+    ``termios.error`` through the SDK. step() must say which port failed, the watchdog must
+    record it rather than die, and close() must not raise."""
+    env = PanTiltRobotEnv(config=config)
+    env.reset(seed=0)
+    env.step(2)
+    emu.stop()
+    with pytest.raises(ServoError, match=rf"servo port {emu.port} failed: .*unplugged"):
+        for _ in range(3):
+            env.step(2)
+    assert not env.torque_on
     env.close()
 
 

@@ -11,6 +11,7 @@ written: no code path writes an unclamped goal.
 from __future__ import annotations
 
 import threading
+from contextlib import contextmanager
 
 from rivc.envs.robot import require
 from rivc.envs.robot.config import JointConfig
@@ -23,6 +24,12 @@ ADDR_PRESENT_POSITION = 132
 ADDR_MAX_POSITION_LIMIT = 48
 ADDR_MIN_POSITION_LIMIT = 52
 POSITION_MODE = 3
+
+try:  # what pyserial lets through when the adapter is unplugged mid-run
+    import termios
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, termios.error)
+except ImportError:  # not POSIX
+    _PORT_ERRORS = (OSError,)
 
 
 class ServoError(RuntimeError):
@@ -74,9 +81,22 @@ class ServoBus:
             raise ServoError(f"{self.name(joint)} refused {what}: "
                              f"{self.packet.getRxPacketError(error)}")
 
+    @contextmanager
+    def _io(self):
+        """The bus lock, with the port's own failures (an unplugged adapter: ``OSError``,
+        ``termios.error`` from inside the SDK) turned into a :class:`ServoError` that names
+        the port; the SDK's busy flag is cleared so that a later transaction may try again."""
+        with self.lock:
+            try:
+                yield
+            except _PORT_ERRORS as e:
+                self.port.is_using = False
+                raise ServoError(f"servo port {self.port_name} failed: {e!r} (was the adapter "
+                                 f"unplugged, or the port closed?)") from e
+
     def _retry(self, joint: JointConfig, what: str, call):
         """``call()`` → (value, result, error), retried on communication failures."""
-        with self.lock:
+        with self._io():
             for attempt in range(self.retries):
                 value, result, error = call()
                 if result == self.sdk.COMM_SUCCESS or attempt == self.retries - 1:
@@ -127,7 +147,7 @@ class ServoBus:
         """GroupSyncWrite of goal positions, ``{role: degrees}``, each clamped to its limits
         first; returns the ticks written."""
         ticks = {}
-        with self.lock:
+        with self._io():
             group = self.sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
             for j in self.joints:
                 if j.role not in goals_deg:
@@ -146,7 +166,7 @@ class ServoBus:
 
     def write_goal_ticks(self, goals: dict[str, int]) -> None:
         """GroupSyncWrite of raw goal ticks, each clamped to its joint's tick limits."""
-        with self.lock:
+        with self._io():
             group = self.sdk.GroupSyncWrite(self.port, self.packet, ADDR_GOAL_POSITION, 4)
             for j in self.joints:
                 if j.role in goals:
@@ -157,7 +177,7 @@ class ServoBus:
     def read_positions(self) -> dict[str, int]:
         """GroupSyncRead of every joint's present position (ticks); on a failure each servo
         is pinged to name the one that does not answer."""
-        with self.lock:
+        with self._io():
             for _ in range(self.retries):
                 group = self.sdk.GroupSyncRead(self.port, self.packet, ADDR_PRESENT_POSITION, 4)
                 for j in self.joints:
@@ -177,7 +197,10 @@ class ServoBus:
         ``COMM_PORT_BUSY``) and half a reply in the input buffer."""
         with self.lock:
             self.port.is_using = False
-            self.port.clearPort()
+            try:
+                self.port.clearPort()
+            except Exception:  # termios.error / OSError: the port is gone; the next packet says so
+                pass
 
     def close(self, *, torque_off: bool = True) -> list[str]:
         """Torque off every joint (best effort: the failures are returned) and close the port."""
