@@ -66,6 +66,35 @@ def test_compiled_step_gives_autograds_theta_bit_for_bit(case):
             assert torch.equal(opt_ref.state[p_ref][key], opt.state[p][key])
 
 
+def test_each_input_signature_gets_its_own_graph_and_torch_compile_is_the_fallback(
+        monkeypatch):
+    """The standalone graph has no guards of its own: a new batch size or a new θf dtype
+    must build a new one (the signature check), and where torch has no standalone_compile
+    the step is torch.compile'd, with the same gradients."""
+    net = mlp(4, (24,), 2, bits=4)
+    params = list(net.parameters())
+
+    def grads(fn, b, seed):
+        obs, actions, y = _data((4,), b, 2, seed)
+        draws = UpdateDraws(net, n=b, epochs=1, steps_per_epoch=1, seed=seed,
+                            device=torch.device("cpu"))
+        draws.permutation()
+        rs = draws.step()
+        draws.close()
+        return fn(params, rs, obs, actions, y)
+
+    eager = step_function(net, compile=False)
+    compiled = step_function(net, compile=True)
+    for b, seed in ((32, 1), (8, 2), (32, 3)):
+        (l0, g0), (l1, g1) = grads(eager, b, seed), grads(compiled, b, seed)
+        assert g1[0].shape == params[0].shape and float(l0) == float(l1)
+        assert all(torch.equal(a, c) for a, c in zip(g0, g1))
+    monkeypatch.delattr(torch._inductor, "standalone_compile")
+    fallback = step_function(net, compile=True)
+    (l0, g0), (l1, g1) = grads(eager, 16, 4), grads(fallback, 16, 4)
+    assert all(torch.equal(a, c) for a, c in zip(g0, g1))
+
+
 def test_one_step_gradients_match_autograd_with_quantized_inputs():
     """The akd1000 profile's quantized flat inputs go through the same prepare()."""
     net = mlp(4, (16,), 2, bits=4, input_bounds=(2.4, 3.0, 0.21, 3.5))

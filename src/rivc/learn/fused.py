@@ -173,15 +173,15 @@ _COMPILED: dict = {}
 
 def step_function(qnet: QNet, *, compile: bool) -> Callable:
     """The update step of ``qnet``: ``(θf list, noise list, obs, actions, y) → (loss, dL/dθf
-    list)``, compiled with ``torch.compile`` when ``compile``. Compiled functions are kept per
-    network structure, so a process compiles each shape once.
+    list)``, compiled when ``compile``. Compiled functions are kept per network structure and
+    input shapes, so a process compiles each once.
 
     ``tanh(W)`` is computed by ATen outside the compiled graph: inductor's vectorized tanh
     differs from ATen's in the last bit for about 1% of inputs, and Q and its gradient start
     from it.
     """
     plan = _layer_plan(qnet)
-    inner = _compiled(qnet, plan) if compile else torch.no_grad()(_make_step(qnet))
+    inner = _Compiled(qnet, plan) if compile else torch.no_grad()(_make_step(qnet))
 
     @torch.no_grad()
     def run(ws, rs, obs, actions, y):
@@ -192,16 +192,66 @@ def step_function(qnet: QNet, *, compile: bool) -> Callable:
     return run
 
 
-def _compiled(qnet: QNet, plan: tuple) -> Callable:
-    fn = _make_step(qnet)
-    key = (plan, qnet.activation, qnet.bits, qnet.sigma, qnet.input_scale,
-           qnet.input_bias, qnet.input_bounds, qnet.input_levels)
-    if key not in _COMPILED:
+def _signature(tensors) -> tuple:
+    return tuple((tuple(t.shape), t.stride(), t.dtype, t.device) for t in tensors)
+
+
+class _Compiled:
+    """The step of ``qnet`` compiled ahead for the shapes it meets.
+
+    The step is traced to one ATen graph (``make_fx``) per input signature (shapes, strides,
+    dtypes, devices) and compiled by inductor as a standalone artifact
+    (``torch._inductor.standalone_compile``; the on-disk cache makes a second process load it
+    in about a second). Calling the artifact skips TorchDynamo's frame evaluation and guards,
+    about 70 µs of a 0.7 ms step on the CartPole MLP: the signature check here is the guard,
+    and it is exact, because this graph has no other inputs. Where that API is missing (other
+    torch versions) the step is ``torch.compile``\ d instead.
+    """
+
+    def __init__(self, qnet: QNet, plan: tuple) -> None:
+        self.fn = _make_step(qnet)
+        self.base = (plan, qnet.activation, qnet.bits, qnet.sigma, qnet.input_scale,
+                     qnet.input_bias, qnet.input_bounds, qnet.input_levels)
+        self.quantized = [n is not None for _, n, *_r in plan]
+        self.last: tuple | None = None  # (signature, artifact) of the last call
+
+    def _flat(self, *args):
+        """The step on a flat argument list: θf of every layer, then tanh(θf) and the noise
+        of each quantized layer, then obs, actions, y."""
+        L, q = len(self.quantized), sum(self.quantized)
+        held = iter(args[L:L + q])
+        ts = [next(held) if k else None for k in self.quantized]
+        d, grads = self.fn(list(args[:L]), ts, list(args[L + q:L + 2 * q]), *args[L + 2 * q:])
+        return (d, *grads)
+
+    def _build(self, args: list[Tensor]) -> Callable:
         # layout_optimization off: convolutions keep eager's memory format (and its oneDNN
         # algorithm, so the same rounding)
-        _COMPILED[key] = torch.compile(torch.no_grad()(fn), dynamic=False, fullgraph=True,
-                                       options={"layout_optimization": False})
-    return _COMPILED[key]
+        patches = {"layout_optimization": False}
+        standalone = getattr(torch._inductor, "standalone_compile", None)
+        if standalone is None:
+            fn = torch.compile(torch.no_grad()(self._flat), dynamic=False, fullgraph=True,
+                               options=patches)
+            return lambda *a: fn(*a)
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        with torch.no_grad():
+            gm = make_fx(self._flat)(*args)
+        art = standalone(gm, args, dynamic_shapes="from_example_inputs",
+                         options={"config_patches": patches})
+        return art
+
+    def __call__(self, ws, ts, rs, obs, actions, y):
+        held = [t for t in ts if t is not None]
+        args = [*ws, *held, *rs, obs, actions, y]
+        sig = _signature(args)
+        if self.last is None or self.last[0] != sig:
+            key = (self.base, sig)
+            if key not in _COMPILED:
+                _COMPILED[key] = self._build(args)
+            self.last = (sig, _COMPILED[key])
+        out = self.last[1](*args)
+        return out[0], list(out[1:])
 
 
 class DirectAdam:
