@@ -362,7 +362,7 @@ class UpdateDraws:
         self.n, self.epochs, self.steps = n, epochs, steps_per_epoch
         self.device = device
         self.rng = np.random.default_rng(seed)
-        self._block: np.ndarray | None = None
+        self._block: list[list[Tensor]] | None = None  # the steps of the block being taken
         self._at = 0
         if device.type == "cpu":
             self.block_steps = max(1, block_values // max(self.per_step, 1))
@@ -381,10 +381,23 @@ class UpdateDraws:
                 left = self.steps
                 while left and self.per_step:
                     k = min(left, self.block_steps)
-                    self._put(self.rng.random(k * self.per_step, dtype=np.float32))
+                    self._put(self._views(self.rng.random(k * self.per_step, dtype=np.float32)))
                     left -= k
         except BaseException as err:  # surfaced in the consumer
             self._put(err)
+
+    def _views(self, block: np.ndarray) -> list[list[Tensor]]:
+        """A block of draws as each step's tensors, one view per layer (made here, on the
+        producer's thread, so that the learner's thread only takes them)."""
+        flat = torch.from_numpy(block)
+        steps, at = [], 0
+        while at < len(block):
+            step = []
+            for shape, k in self.sizes:
+                step.append(flat[at:at + k].view(shape))
+                at += k
+            steps.append(step)
+        return steps
 
     def _put(self, item) -> None:
         while not self._stop.is_set():
@@ -415,11 +428,8 @@ class UpdateDraws:
                     for shape, _ in self.sizes]
         if self._block is None or self._at == len(self._block):
             self._block, self._at = self._get(), 0
-        out = []
-        for shape, k in self.sizes:
-            out.append(torch.from_numpy(self._block[self._at:self._at + k]).view(shape))
-            self._at += k
-        return out
+        self._at += 1
+        return self._block[self._at - 1]
 
     def close(self) -> None:
         if self.device.type == "cpu":
