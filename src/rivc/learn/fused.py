@@ -66,24 +66,26 @@ def _layer_plan(qnet: QNet) -> tuple[tuple, ...]:
     return tuple(plan)
 
 
-def _quantize(t: Tensor, r: Tensor, n: int) -> tuple[Tensor, Tensor]:
-    """``(Q, m)``: Q(w) from ``t = tanh w`` with noise ``r`` (Eq. 13), and ``m = max|t|``."""
+def _quantize(t: Tensor, r: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``(Q, m, c)``: Q(w) from ``t = tanh w`` with noise ``r`` (Eq. 13), ``m = max|t|`` and
+    the scale ``c = n/(2m)``."""
     m = torch.clamp_min(t.abs().amax(), torch.finfo(t.dtype).tiny)
     c = (n / (2 * m.double())).float()  # Python's n/(2m) in double, rounded to float32
     nu = t * c + r + (n - 1) / 2  # three rounded operations, as in rivc.learn.quant._levels
     j = torch.round(nu).clamp(0, n)
-    return (2 * j - n) / n, m
+    return (2 * j - n) / n, m, c
 
 
-def _quantize_backward(g: Tensor, t: Tensor, m: Tensor) -> Tensor:
-    """dL/dw from dL/dQ (:class:`rivc.learn.quant._QuantizeWeight`'s backward)."""
+def _quantize_backward(g: Tensor, t: Tensor, m: Tensor) -> tuple[Tensor, Tensor]:
+    """dL/dw from dL/dQ (:class:`rivc.learn.quant._QuantizeWeight`'s backward), and the max
+    term's scalar ``gm``."""
     gt = g / m
     s = (g.double() * t.double()).sum()
     at_max = t.abs() == m
     count = torch.clamp_min(at_max.sum(), 1)
     gm = ((-s) / (m.double() * m.double()) / count.double()).float()
     gt = gt + torch.sign(t) * at_max * gm
-    return gt * (1 - t * t)
+    return gt * (1 - t * t), gm
 
 
 def _activate(z: Tensor, act: tuple) -> tuple[Tensor, Tensor]:
@@ -115,8 +117,9 @@ def _forward(qs, plan, x, act):
     return z, inputs, masks, shapes
 
 
-def _backward(gz, qs, saved, fwd, plan, act) -> list[Tensor]:
-    """dL/dθf of every layer from dL/dP, as autograd computes it."""
+def _backward(gz, qs, saved, fwd, plan, act, scalars: list[Tensor]) -> list[Tensor]:
+    """dL/dθf of every layer from dL/dP, as autograd computes it (each quantized layer's
+    ``gm`` appended to ``scalars``)."""
     _, inputs, masks, shapes = fwd
     relu, _, sigma = act
     grads: list[Tensor] = [None] * len(plan)  # type: ignore[list-item]
@@ -131,7 +134,11 @@ def _backward(gz, qs, saved, fwd, plan, act) -> list[Tensor]:
         else:
             gq = gz.t().mm(x)  # = autograd's (x^T·g)^T, bit for bit (tests check)
             gx = gz.mm(q) if need_input else None
-        g = gq if saved[i] is None else _quantize_backward(gq, *saved[i])
+        if saved[i] is None:
+            g = gq
+        else:
+            g, gm = _quantize_backward(gq, *saved[i])
+            scalars.append(gm)
         grads[i] = g.contiguous()  # the layout autograd gives a parameter's grad
         if need_input:
             if flat:
@@ -147,15 +154,16 @@ def _make_step(qnet: QNet) -> Callable:
     prepare = qnet.prepare
 
     def step(ws: list[Tensor], ts: list[Tensor | None], rs: list[Tensor], obs: Tensor,
-             actions: Tensor, y: Tensor) -> tuple[Tensor, list[Tensor]]:
-        qs, saved, noise = [], [], iter(rs)
+             actions: Tensor, y: Tensor) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        qs, saved, noise, scalars = [], [], iter(rs), []
         for w, t, (_, n, *_rest) in zip(ws, ts, plan):
             if n is None:
                 qs.append(w)
                 saved.append(None)
             else:
-                q, m = _quantize(t, next(noise), n)
+                q, m, c = _quantize(t, next(noise), n)
                 qs.append(q)
+                scalars.append(c)
                 saved.append((t, m))
         fwd = _forward(qs, plan, prepare(obs), act)
         p_sa = fwd[0].gather(1, actions[:, None]).squeeze(1)
@@ -163,7 +171,11 @@ def _make_step(qnet: QNet) -> Callable:
         # dL/dP of ½·mean((y − P(s, a))²), in autograd's order of operations
         g_psa = -((0.5 / len(y)) * (2 * d))
         gz = torch.zeros_like(fwd[0]).scatter_add(1, actions[:, None], g_psa[:, None])
-        return d, _backward(gz, qs, saved, fwd, plan, act)
+        grads = _backward(gz, qs, saved, fwd, plan, act, scalars)
+        # the per-layer scalars (c, gm) are returned too: an output is stored once, where
+        # inductor would otherwise recompute it (two float64 divisions) in every iteration
+        # of the loop over the layer's weights
+        return d, grads, scalars
 
     return step
 
@@ -186,7 +198,7 @@ def step_function(qnet: QNet, *, compile: bool) -> Callable:
     @torch.no_grad()
     def run(ws, rs, obs, actions, y):
         ts = [None if n is None else torch.tanh(w) for w, (_, n, *_r) in zip(ws, plan)]
-        d, grads = inner(ws, ts, rs, obs, actions, y)
+        d, grads, _ = inner(ws, ts, rs, obs, actions, y)
         return 0.5 * d.square().mean(), grads  # td_loss, with ATen's reduction order
 
     return run
@@ -221,8 +233,9 @@ class _Compiled:
         L, q = len(self.quantized), sum(self.quantized)
         held = iter(args[L:L + q])
         ts = [next(held) if k else None for k in self.quantized]
-        d, grads = self.fn(list(args[:L]), ts, list(args[L + q:L + 2 * q]), *args[L + 2 * q:])
-        return (d, *grads)
+        d, grads, scalars = self.fn(list(args[:L]), ts, list(args[L + q:L + 2 * q]),
+                                    *args[L + 2 * q:])
+        return (d, *grads, *scalars)
 
     def _build(self, args: list[Tensor]) -> Callable:
         # layout_optimization off: convolutions keep eager's memory format (and its oneDNN
@@ -251,7 +264,7 @@ class _Compiled:
                 _COMPILED[key] = self._build(args)
             self.last = (sig, _COMPILED[key])
         out = self.last[1](*args)
-        return out[0], list(out[1:])
+        return out[0], list(out[1:1 + len(ws)]), None  # the scalars are not needed
 
 
 class DirectAdam:
