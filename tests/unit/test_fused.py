@@ -165,3 +165,34 @@ print(same, len(mine), len(out[0][1]))
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["True", "1", "0"], (r.stdout, r.stderr[-2000:])
+
+
+def test_an_mlp_updates_on_one_thread_and_the_setting_comes_back(monkeypatch):
+    """update_threads: one torch thread for a net without convolutions (its products are too
+    small for two), torch's choice for a CNN, the user's number when given; fit_targets
+    puts the process's setting back afterwards."""
+    from rivc.learn import learners
+    from rivc.learn.learners import update_threads
+
+    cpu = torch.device("cpu")
+    small = mlp(4, (8,), 2, bits=4)
+    assert update_threads(small, None, cpu) == 1
+    assert update_threads(small, 3, cpu) == 3
+    assert update_threads(cnn((3, 24, 24), 2, convs=((4, 5, 2),), hidden=(8,), bits=4),
+                          None, cpu) is None
+    seen = []
+    real = learners.td_loss
+    monkeypatch.setattr(learners, "td_loss", lambda *a: seen.append(torch.get_num_threads())
+                        or real(*a))
+    was = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        obs, actions, y = _data((4,), 64, 2)
+        opt = torch.optim.Adam(small.parameters(), lr=1e-3)
+        fit_targets(small, opt, obs, actions, y, epochs=1, batch_size=32, seed=0, compile="off")
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+        fit_targets(small, opt, obs, actions, y, epochs=1, batch_size=32, seed=0,
+                    compile="off", threads=2)
+        assert seen == [1, 1, 2, 2]
+    finally:
+        torch.set_num_threads(was)

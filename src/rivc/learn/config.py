@@ -81,7 +81,8 @@ class TrainConfig(TaskConfig):
     seed: int = _f(0, "seed of everything (weights, episodes, minibatches, noise)", lo=0,
                    hi=2**63 - 1)
     device: str = _f("cpu", "torch device of the learner (cpu, cuda, cuda:N, mps)")
-    threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice",
+    threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice "
+                             "(and 1 for the update of a net without convolutions)",
                              lo=1, hi=1024)
     compile: str = _f("auto", f"compile the update step and the in-process SNN simulation "
                               f"with torch.compile, one of {COMPILE_CHOICES}: auto = updates "

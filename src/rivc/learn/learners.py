@@ -12,6 +12,7 @@ reward-modulated STDP) implement all of it. One update of the gradient learner
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ from rivc.learn.fused import (
 from rivc.learn.methods import Method, get_method
 from rivc.learn.nets import QNet, cnn, mlp, parse_convs
 from rivc.learn.normalize import normalize
-from rivc.learn.quant import FLOAT_BITS
+from rivc.learn.quant import FLOAT_BITS, QConv2d
 from rivc.learn.rstdp import returns_to_go, rstdp_delta, rstdp_step
 from rivc.runtime.collector import PolicyArtifact, Runtime, TaskSpaces
 from rivc.runtime.rstdp_net import RSTDPNet
@@ -126,16 +127,43 @@ def n_minibatches(n: int, batch_size: int) -> int:
     return max(1, round(n / batch_size))
 
 
+def update_threads(qnet: QNet, threads: int | None, device: torch.device) -> int | None:
+    """Torch CPU threads for an update of ``qnet``: ``threads`` when given; else one for a
+    net without convolutions, whose matrix products (32 × 256 · 256 × 256 on the CartPole
+    MLP) are too small to gain from a second thread and leave that core to the thread that
+    draws the noise (2 043 against 1 699 steps/s on 2 cores, docs/performance.md); else
+    torch's choice (``None``)."""
+    if threads is not None or device.type != "cpu":
+        return threads
+    return None if any(isinstance(layer, QConv2d) for layer in qnet.layers) else 1
+
+
+@contextlib.contextmanager
+def _num_threads(n: int | None):
+    """torch's intra-op threads set to ``n`` for the block (unchanged when ``None``)."""
+    if n is None:
+        yield
+        return
+    was = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(was)
+
+
 def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
                 actions: torch.Tensor, y: torch.Tensor, *, epochs: int, batch_size: int,
-                seed: int, compile: str = "off") -> tuple[float, int]:
+                seed: int, compile: str = "off", threads: int | None = None
+                ) -> tuple[float, int]:
     """C epochs of minibatch regression of ``P(s, a; Q_noisy(θf))`` on fixed ``y``.
 
     ``seed`` drives the shuffles and the weight noise (:class:`rivc.learn.fused.UpdateDraws`).
     ``compile`` (``auto``/``on``/``off``, :data:`rivc.learn.fused.COMPILE_CHOICES`) runs full
     minibatches through the compiled step of :mod:`rivc.learn.fused`, which computes the same
-    θf; ``off`` (and a short last minibatch) uses autograd. Returns the mean loss over every
-    step and the number of gradient steps.
+    θf; ``off`` (and a short last minibatch) uses autograd. ``threads``: torch CPU threads for
+    the update (:func:`update_threads` when ``None``). Returns the mean loss over every step
+    and the number of gradient steps.
     """
     n = len(y)
     device = obs.device
@@ -146,7 +174,7 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
                         device=device)
     total, steps = torch.zeros((), device=device), 0
     try:
-        with flush_denormals():
+        with flush_denormals(), _num_threads(update_threads(qnet, threads, device)):
             for _ in range(epochs):
                 perm = draws.permutation().to(device)
                 for k in range(per_epoch):
@@ -307,7 +335,7 @@ class GradientLearner:
         loss, steps = fit_targets(self.qnet, self.opt, data["obs"], data["actions"], y,
                                   epochs=self.cfg.epochs, batch_size=self.cfg.batch_size,
                                   seed=derive_seed(self.cfg.seed, iteration, STREAM_UPDATE),
-                                  compile=self.cfg.compile)
+                                  compile=self.cfg.compile, threads=self.cfg.threads)
         self._snn = self._akida = None
         return Update(loss=loss, steps=steps)
 
