@@ -217,7 +217,7 @@ class _Compiled:
     in about a second). Calling the artifact skips TorchDynamo's frame evaluation and guards,
     about 70 µs of a 0.7 ms step on the CartPole MLP: the signature check here is the guard,
     and it is exact, because this graph has no other inputs. Where that API is missing (other
-    torch versions) the step is ``torch.compile``\ d instead.
+    torch versions) the step goes through ``torch.compile`` instead.
     """
 
     def __init__(self, qnet: QNet, plan: tuple) -> None:
