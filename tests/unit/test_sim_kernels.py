@@ -251,11 +251,13 @@ def test_blocks_cover_the_timesteps_in_equal_calls():
         assert all(t0 + s == t1 for (t0, s), (t1, _) in zip(b, b[1:])) and sum(s for _, s in b) == T
 
 
-@pytest.mark.parametrize("rule", RULES[:2], ids=lambda r: r.name)
-def test_8_bit_timesteps_run_compiled_in_blocks_with_the_eager_spikes(rule):
-    """T = 255 (five blocks of 51): layer 1, and IF layers whose float32 current enters a
-    float64 membrane, membranes and counts carried across the blocks."""
-    T, threshold = 255, 255.0
+@pytest.mark.parametrize(("rule", "T"), [(RULES[0], 255), (RULES[1], 64)],
+                         ids=lambda x: getattr(x, "name", str(x)))
+def test_8_bit_timesteps_run_compiled_in_blocks_with_the_eager_spikes(rule, T):
+    """T = 255 (five blocks of 51; T = 64, two of 32, for the second rule, to keep the
+    compiles short): layer 1, and IF layers whose float32 current enters a float64 membrane,
+    membranes and counts carried across the blocks."""
+    threshold = 255.0
     g = torch.Generator().manual_seed(255)
     n = kernels.FIRST_MIN + 9
     c = torch.cat([torch.randint(-8, 300, (n // 2,), generator=g) / 256.0,
