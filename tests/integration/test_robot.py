@@ -76,7 +76,10 @@ def test_an_episode_matches_the_simulated_task(config, emu):
     assert np.allclose(rewards, sim_rewards, atol=1.0), (rewards, sim_rewards)
     env.reset(seed=1)
     moved = [env.step(a) for a in (2, 2, 0, 0)]  # E, E, N, N
-    assert moved[-1][4]["goal_pan"] == 8.0 and moved[-1][4]["goal_tilt"] == 8.0
+    last = moved[-1][4]
+    assert last["goal_pan"] == 8.0 and last["goal_tilt"] == 8.0
+    # the step's own readings: on the way or there (pan has moved for three steps)
+    assert 0.0 < last["pan"] <= 8.2 and -0.2 <= last["tilt"] <= 8.2, last
     # The servos arrive in real time (4° is 15 ms at top speed); a loaded machine can read them
     # on the way, so wait for them here (well inside the 0.3 s watchdog) rather than assume.
     deadline, angles = time.monotonic() + 0.2, env.unwrapped.read_angles()
@@ -179,8 +182,9 @@ def test_torque_goes_off_after_a_transaction_cut_short(config, emu):
 
 def test_an_unplugged_adapter_is_a_servo_error_that_names_the_port(config, emu):
     """The pty going away mid-run is what pulling the USB adapter does: pyserial lets
-    ``termios.error`` through the SDK. step() must say which port failed, the watchdog must
-    record it rather than die, and close() must not raise."""
+    ``termios.error`` through the SDK. step() must say which port failed and turn the torque
+    off, the watchdog must live on (and record nothing but a servo error), and close() must
+    not raise."""
     env = PanTiltRobotEnv(config=config)
     env.reset(seed=0)
     env.step(2)
@@ -189,6 +193,9 @@ def test_an_unplugged_adapter_is_a_servo_error_that_names_the_port(config, emu):
         for _ in range(3):
             env.step(2)
     assert not env.torque_on
+    time.sleep(0.4)  # past the 0.3 s watchdog
+    assert env._watchdog.is_alive()
+    assert env.watchdog_error is None or isinstance(env.watchdog_error, ServoError)
     env.close()
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from rivc.learn import fused
 from rivc.learn.config import preset
 from rivc.learn.fused import (
     AUTO_MIN_STEPS,
@@ -18,7 +19,7 @@ from rivc.learn.fused import (
     should_compile,
     step_function,
 )
-from rivc.learn.learners import fit_targets, n_minibatches
+from rivc.learn.learners import _num_threads, fit_targets, n_minibatches
 from rivc.learn.nets import cnn, mlp
 
 
@@ -51,6 +52,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.filterwarnings("error:torch.compile of:RuntimeWarning")  # a failed compile fails
 def test_compiled_step_gives_autograds_theta_bit_for_bit(case):
     make, shape, n, n_actions = CASES[case]
     obs, actions, y = _data(shape, n, n_actions)
@@ -68,9 +70,10 @@ def test_compiled_step_gives_autograds_theta_bit_for_bit(case):
 
 def test_each_input_signature_gets_its_own_graph_and_torch_compile_is_the_fallback(
         monkeypatch):
-    """The standalone graph has no guards of its own: a new batch size or a new θf dtype
-    must build a new one (the signature check), and where torch has no standalone_compile
-    the step is torch.compile'd, with the same gradients."""
+    """The standalone graph has no guards of its own: a new batch size or another torch
+    thread count (inductor writes it into the code) must build a new graph, a seen one must
+    not, and where torch has no standalone_compile the step is torch.compile'd, with the
+    same gradients."""
     net = mlp(4, (24,), 2, bits=4)
     params = list(net.parameters())
 
@@ -85,13 +88,28 @@ def test_each_input_signature_gets_its_own_graph_and_torch_compile_is_the_fallba
 
     eager = step_function(net, compile=False)
     compiled = step_function(net, compile=True)
-    for b, seed in ((32, 1), (8, 2), (32, 3)):
-        (l0, g0), (l1, g1) = grads(eager, b, seed), grads(compiled, b, seed)
+    built = []
+    for b, seed, threads in ((32, 1, 2), (8, 2, 2), (32, 3, 2), (32, 5, 1), (8, 6, 2)):
+        before = len(fused._COMPILED)
+        with _num_threads(threads):
+            (l0, g0), (l1, g1) = grads(eager, b, seed), grads(compiled, b, seed)
+        built.append(len(fused._COMPILED) - before)
         assert g1[0].shape == params[0].shape and float(l0) == float(l1)
         assert all(torch.equal(a, c) for a, c in zip(g0, g1))
+    assert built == [1, 1, 0, 1, 0]
+
+    calls = []
+    real = torch.compile
+
+    def spy(*a, **k):
+        calls.append(k)
+        return real(*a, **k)
+
     monkeypatch.delattr(torch._inductor, "standalone_compile")
+    monkeypatch.setattr(torch, "compile", spy)
     fallback = step_function(net, compile=True)
     (l0, g0), (l1, g1) = grads(eager, 16, 4), grads(fallback, 16, 4)
+    assert len(calls) == 1 and calls[0]["fullgraph"]
     assert all(torch.equal(a, c) for a, c in zip(g0, g1))
 
 

@@ -205,7 +205,13 @@ def step_function(qnet: QNet, *, compile: bool) -> Callable:
 
 
 def _signature(tensors) -> tuple:
-    return tuple((tuple(t.shape), t.stride(), t.dtype, t.device) for t in tensors)
+    """What a compiled step is specialized to: each input's shape, strides, dtype and device,
+    and the process state inductor bakes into its code (the torch thread count, which fixes
+    the generated OpenMP regions and scratch sizes; deterministic algorithms; the default
+    dtype) — what TorchDynamo's guards would check."""
+    state = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(),
+             torch.get_default_dtype())
+    return (state, *((tuple(t.shape), t.stride(), t.dtype, t.device) for t in tensors))
 
 
 class _Compiled:
@@ -215,8 +221,9 @@ class _Compiled:
     dtypes, devices) and compiled by inductor as a standalone artifact
     (``torch._inductor.standalone_compile``; the on-disk cache makes a second process load it
     in about a second). Calling the artifact skips TorchDynamo's frame evaluation and guards,
-    about 70 µs of a 0.7 ms step on the CartPole MLP: the signature check here is the guard,
-    and it is exact, because this graph has no other inputs. Where that API is missing (other
+    about 70 µs of a 0.7 ms step on the CartPole MLP: the signature check here
+    (:func:`_signature`) is the guard, exact because this graph has no other inputs and the
+    process state it depends on is part of the signature. Where that API is missing (other
     torch versions) the step goes through ``torch.compile`` instead.
     """
 

@@ -140,11 +140,13 @@ def update_threads(qnet: QNet, threads: int | None, device: torch.device) -> int
 
 @contextlib.contextmanager
 def _num_threads(n: int | None):
-    """torch's intra-op threads set to ``n`` for the block (unchanged when ``None``)."""
-    if n is None:
+    """torch's intra-op threads set to ``n`` for the block (unchanged when ``None`` or
+    already ``n``). Not for blocks that start threads: in torch's OpenMP build the setting is
+    also the default of threads not yet started, and the restore reaches only this one."""
+    was = torch.get_num_threads()
+    if n is None or n == was:
         yield
         return
-    was = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
         yield

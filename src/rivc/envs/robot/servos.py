@@ -199,7 +199,7 @@ class ServoBus:
             self.port.is_using = False
             try:
                 self.port.clearPort()
-            except Exception:  # termios.error / OSError: the port is gone; the next packet says so
+            except _PORT_ERRORS:  # the port is gone; the next packet says so
                 pass
 
     def close(self, *, torque_off: bool = True) -> list[str]:
@@ -215,6 +215,10 @@ class ServoBus:
                         self.torque(j, False)
                     except ServoError as e:
                         failures.append(str(e))
-            self.port.closePort()
-            self.is_open = False
+            try:
+                self.port.closePort()
+            except _PORT_ERRORS as e:  # an unplugged adapter: the file descriptor is gone anyway
+                failures.append(f"servo port {self.port_name}: closing failed: {e!r}")
+            finally:
+                self.is_open = False
         return failures
