@@ -103,6 +103,7 @@ def _build_edge(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a reply before reconnecting [default: 10]")
     p.add_argument("--give-up", type=_positive(float, "--give-up"), default=600.0, metavar="S",
                    help="exit after S seconds without anything useful from the learner "
+                        "(a learner whose run is over says so, and the edge exits at once) "
                         "[default: 600]")
     p.add_argument("--max-episodes", type=_positive(int, "--max-episodes"), default=None)
     p.add_argument("--max-timesteps", type=_positive(int, "--max-timesteps"), default=4095,
@@ -261,7 +262,8 @@ def _cmd_edge(args: argparse.Namespace) -> int:
         return 1
     finally:
         edge.close()
-    print(f"edge {edge.edge_id}: {n} episodes")
+    print(f"edge {edge.edge_id}: {n} episodes" + (", the learner's run is over"
+                                                    if edge.finished else ""))
     return 0
 
 

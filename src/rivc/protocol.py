@@ -176,8 +176,13 @@ class Ack(Message, frozen=True, tag="ack"):
     duplicate: bool
 
 
+FINISHED = "finished"
+"""The ``error`` code of a learner whose run is over; an edge that gets it stops."""
+
+
 class Error(Message, frozen=True, tag="error"):
-    """Learner → edge: the message was refused; ``code`` says why."""
+    """Learner → edge: the message was refused; ``code`` says why (``finished``: the run is
+    over, and the edge stops)."""
 
     code: Annotated[str, Meta(max_length=64)]
     message: Annotated[str, Meta(max_length=4000)]

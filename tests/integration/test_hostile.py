@@ -294,6 +294,12 @@ HOSTILE_LEARNERS = {
                       "assignment of 1 episodes with 3 reset"),
     "refused": ({P.Hello: encode(P.Error(code="no", message=f"go away{ESC}"))}, 1,
                 "learner refused this edge"),
+    # a learner whose run is over says so, before or after the hello: exit 0 at once
+    "over-at-hello": ({P.Hello: encode(P.Error(code="finished", message="over"))}, 0,
+                      "the learner's run is over"),
+    "over-at-ready": ({P.Hello: WELCOME, P.Ready: encode(P.Error(code="finished",
+                                                                  message="over"))}, 0,
+                      "edge over-at-ready: 0 episodes, the learner's run is over"),
     "header-bomb": (serving(struct.pack("<Q", 2**63) + b"{}"), 1, "truncated safetensors"),
     "bad-hash": ({**serving(GOOD), P.GetPolicy: policy(GOOD, "0" * 64)}, 1, "SHA-256"),
     "timesteps": (serving(snn_artifact(timesteps=10**6)), 1, "1000000 timesteps"),

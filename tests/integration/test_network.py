@@ -34,9 +34,9 @@ def start(*args, log=None):
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
-def edge(port, name, *extra):
+def edge(port, name, *extra, log=None):
     return start("edge", "--connect", f"tcp://127.0.0.1:{port}", "--horizon", "20",
-                 "--edge-id", name, "--timeout", "2", "--give-up", "20", *extra)
+                 "--edge-id", name, "--timeout", "2", "--give-up", "20", *extra, log=log)
 
 
 CAPS = P.Capabilities(env="CartPole-v1", horizon=20, obs_shape=[4], obs_dtype="float32",
@@ -76,10 +76,15 @@ def test_two_edges_equal_the_in_process_run(tmp_path):
     out = tmp_path / "net"
     serve = start("serve", *TINY, "--iterations", 3, "--edges", 2,
                   "--bind", f"tcp://127.0.0.1:{port}", "--out", out)
-    edges = [edge(port, "a"), edge(port, "b")]
+    logs = [open(tmp_path / f"edge-{n}.log", "w+") for n in "ab"]
+    edges = [edge(port, n, log=f) for n, f in zip("ab", logs)]
     assert wait(serve) == 0
-    for e in edges:
-        wait(e, 60)
+    for e, f in zip(edges, logs):
+        # told that the run is over, each edge stops at once (well before its 20 s --give-up)
+        assert e.wait(timeout=10) == 0
+        f.seek(0)
+        assert "the learner's run is over" in f.read()
+        f.close()
     net, local = read_metrics(out), in_process(tmp_path, 3)
     assert [r["samples"] for r in net] == [r["samples"] for r in local]
     assert [r["reward_mean"] for r in net] == [r["reward_mean"] for r in local]

@@ -330,6 +330,9 @@ def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: Progr
             save_checkpoint(run_dir, learner, i)
             plot_learning_curve(rows, run_dir / CURVE, title=f"{cfg.env} — {cfg.method}")
             progress(format_row(row, cfg.iterations))
+        finish = getattr(collector, "finish", None)  # networked: tell the edges, who stop
+        if finish is not None:
+            finish()
     finally:
         kernels.set_compile(simulation_setting)
         collector.close()

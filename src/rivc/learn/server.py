@@ -53,6 +53,8 @@ RCVHWM = 8
 """Frames queued per connection before ZeroMQ stops reading from it."""
 STALE_VERSIONS = 3
 """With ``keep_stale``, samples of this many older versions can still be stored."""
+FINISH_LINGER_S = 2.0
+"""How long a learner whose run is over stays to tell its edges (``NetworkCollector.finish``)."""
 
 
 @dataclass
@@ -136,6 +138,9 @@ class NetworkCollector:
             raise ValueError(f"cannot listen on {bind!r}: {e}") from None
         self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.current: _Iteration | None = None
+        self.finished = False
+        self.told: set[str] = set()
+        """Sessions told that the run is over."""
 
     def _secure(self, keys_dir: Path) -> None:
         from zmq.auth.thread import ThreadAuthenticator
@@ -261,7 +266,27 @@ class NetworkCollector:
         self.sessions.move_to_end(session)
         return s
 
+    def finish(self, linger_s: float = FINISH_LINGER_S) -> None:
+        """The run is over: answer every message with the error ``finished`` (edges that get it
+        stop, instead of retrying for their ``--give-up`` seconds), until every live session
+        has been told or ``linger_s`` has passed. Not called when the learner stops on an
+        error or Ctrl-C: a learner resumed later finds its edges still retrying."""
+        self.finished, self.current = True, None
+        deadline = time.monotonic() + linger_s
+        while set(self.sessions) - self.told and time.monotonic() < deadline:
+            self._serve_once(20)
+        if self.told:
+            self.log(f"told {len(self.told)} edge session(s) that the run is over")
+
+    def _finished(self, identity: bytes, msg: P.AnyMessage) -> P.Error:
+        s = self.sessions.get(getattr(msg, "session", None) or "")
+        if s is not None and s.identity == identity:
+            self.told.add(s.session)
+        return P.Error(code=P.FINISHED, message="the learner's run is over; nothing more to do")
+
     def _handle(self, identity: bytes, msg: P.AnyMessage, key_name: str | None) -> P.Message:
+        if self.finished:
+            return self._finished(identity, msg)
         if isinstance(msg, P.Hello):
             return self._hello(identity, msg, key_name)
         if isinstance(msg, P.Ready):

@@ -68,6 +68,10 @@ DEFAULT_LOCKSTEP_ENVS = 16
 :data:`rivc.envs.registry.SPACES_TWIN`, gets one)."""
 
 
+class RunFinished(Exception):
+    """The learner said its run is over (the error ``finished``)."""
+
+
 class EdgeError(RuntimeError):
     """The learner sent something this edge will not run (the message says what)."""
 
@@ -172,6 +176,8 @@ class Edge:
         self.seq = itertools.count()
         self.policy_s = 0.0
         self.episodes_done = 0
+        self.finished = False
+        """Whether the learner said its run is over."""
 
     # --------------------------------------------------------------------- connection
     def _open(self) -> None:
@@ -198,6 +204,8 @@ class Edge:
                      "reconnecting")
             self._pause()
             return None
+        if isinstance(reply, P.Error) and reply.code == P.FINISHED:
+            raise RunFinished
         if isinstance(reply, P.Error):
             self.log(f"learner refused {type(msg).__name__.lower()}: "
                      f"{P.clean(reply.message, 200)}")
@@ -291,8 +299,17 @@ class Edge:
                          lengths=ro.episode_lengths, **P.pack_samples(t, ro.episode_lengths))
 
     def run(self, *, max_episodes: int | None = None, reconnect_s: float = 600.0) -> int:
-        """Work until the learner has been silent (or useless) for ``reconnect_s`` seconds, or
-        ``max_episodes`` episodes are acknowledged."""
+        """Work until the learner says its run is over, has been silent (or useless) for
+        ``reconnect_s`` seconds (``TimeoutError``), or ``max_episodes`` episodes are
+        acknowledged; returns the episodes acknowledged."""
+        try:
+            return self._run(max_episodes, reconnect_s)
+        except RunFinished:
+            self.finished = True
+            self.log(f"{self.edge_id}: the learner's run is over; stopping")
+            return self.episodes_done
+
+    def _run(self, max_episodes: int | None, reconnect_s: float) -> int:
         self._connect(time.monotonic() + reconnect_s)
         unacked: P.Samples | None = None
         last_useful = time.monotonic()
