@@ -336,3 +336,41 @@ def test_16_bit_weights_split_in_two_exact_float32_products(compile_on, monkeypa
     want = S.simulate(wide, obs)
     assert sum(float(c.sum()) for c in want.counts[1:]) > 0
     assert _same(got["on"], want) and _same(got["off"], want)
+
+
+@pytest.mark.parametrize("neuron", ["rate-exact", "paper"])
+def test_int8_products_give_the_float_spikes(neuron, monkeypatch):
+    """Fully connected hidden layers whose σ·W are whole numbers within ±127 multiply spikes in
+    int8 with int32 sums: the same whole-number currents as the float product, so the same
+    spikes, compiled or not; a conv layer, weights past ±127 and float weights keep the float
+    product."""
+    from rivc.runtime.snn import SNN
+
+    # exact on any CPU; only where it is used by default depends on speed
+    monkeypatch.setattr(S, "_INT8_CPUS", (torch.backends.cpu.get_cpu_capability(),))
+    torch.manual_seed(3)
+    cases = [  # net, observations, which hidden layers multiply in int8
+        (mlp(4, (64, 48, 32), 2, bits=4), torch.randn(600, 4) * 0.6, [True, True]),
+        (mlp(5, (40, 24), 3, bits=7), torch.randn(40, 5), [True]),  # σW up to 127
+        (mlp(3, (30, 20), 2, bits=4, sigma=2.0), torch.randn(64, 3), [True]),
+        (mlp(3, (30, 20), 2, bits=8), torch.randn(64, 3), [False]),  # up to 255
+        (mlp(3, (30, 20), 2, bits=32), torch.randn(64, 3), [False]),  # float weights
+        (cnn((3, 20, 20), 4, bits=4, convs=((4, 5, 2, 1), (8, 3, 1, 0)), hidden=(32,),
+             input_scale=1 / 255), torch.randint(0, 256, (9, 3, 20, 20)).to(torch.uint8),
+         [False, True]),  # the FC layer reads the channels-last conv's spikes
+    ]
+    for k, (net, obs, integer) in enumerate(cases):
+        snn = convert(net, neuron=neuron)
+        assert [w is not None for w in snn.derived.integer] == integer
+        monkeypatch.setattr(S, "INTEGER_PRODUCTS", False)
+        floats = SNN.from_parts(*snn.to_parts())
+        assert all(w is None for w in floats.derived.integer)
+        monkeypatch.setattr(S, "INTEGER_PRODUCTS", True)
+        # compiled for one rule's first MLP and CNN only (each compile takes seconds)
+        compiled = neuron == "rate-exact" and k in (0, len(cases) - 1)
+        for setting in ("off", "on") if compiled else ("off",):
+            kernels.set_compile(setting)
+            want = S.simulate(floats, obs)
+            assert sum(float(c.sum()) for c in want.counts[1:]) > 0
+            assert _same(S.simulate(snn, obs), want)
+    kernels.set_compile("auto")

@@ -21,7 +21,10 @@ How it is computed, and why it is exact:
   and float64 otherwise, so ``>`` and ``≥`` at ties are decided exactly, as on a chip. The
   matmul / convolution runs in float32 whenever one step's current is exact in it, also
   when the membrane (T such currents) needs float64: 8-bit nets at T = 255. Larger integer
-  weights (16 bits) are split in two float32 products whose float64 sum is exact.
+  weights (16 bits) are split in two float32 products whose float64 sum is exact. A fully
+  connected layer whose ``σ·W`` are whole numbers within ±127 (up to 7-bit weights at σ = 1)
+  multiplies on the CPU in int8 with int32 sums (``torch._int_mm``): the same whole numbers,
+  several times faster (:func:`_integer_weight`).
 - Time is folded into the batch: each layer's input currents for all timesteps come from one
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
@@ -245,6 +248,32 @@ def _hidden_weight(snn: SNN, layer: SNNLayer) -> Tensor:
     return _layout(layer, w.to(_product_dtype(snn, layer)))
 
 
+INTEGER_PRODUCTS = True
+"""Whether fully connected layers may multiply in int8 (:func:`_integer_weight`)."""
+INT8_MIN_ROWS = 128
+"""Timesteps × observations from which the int8 product pays for its conversions (below, at
+T = 15 and one to four observations, it measured 0.9–1.1× the float32 one)."""
+_INT8_CPUS = ("AVX512",)
+"""torch CPU capabilities where int8 products were measured faster than float32 ones (AVX-512
+with VNNI / AMX here: 3.7× on 8 190 × 256 × 256); elsewhere the float32 product runs."""
+
+
+def _integer_weight(snn: SNN, layer: SNNLayer) -> Tensor | None:
+    """``σ·W`` as an int8 ``[fan_in, out]`` matrix, or ``None``: for a fully connected hidden
+    layer on the CPU whose ``σ·W`` are whole numbers within ±127. Its inputs are spikes (0 or
+    1), so ``torch._int_mm`` sums whole numbers in int32, exactly, as the float32 product does
+    (every partial sum is a whole number below 2^22 there): the same current, from oneDNN's
+    int8 kernels (VNNI, AMX), which run it several times faster than float32."""
+    if (not INTEGER_PRODUCTS or layer.kind != "linear" or layer.weight.device.type != "cpu"
+            or torch.backends.cpu.get_cpu_capability() not in _INT8_CPUS
+            or not hasattr(torch, "_int_mm") or _split_shift(snn, layer)):
+        return None
+    w = snn.sigma * layer.weight.to(torch.float64)
+    if float(w.abs().max()) > 127 or not torch.equal(w, w.round()):
+        return None
+    return w.to(torch.int8).t().contiguous()
+
+
 def _layout(layer: SNNLayer, weight: Tensor) -> Tensor:
     """Hidden convolutions run channels-last (oneDNN's native layout: 15–20% faster on the
     T-folded spike trains here). Their sums are of whole numbers, exact in any order, so the
@@ -265,6 +294,8 @@ class Derived:
     """Each hidden layer's membrane dtype (its weight's dtype is that of its product)."""
     shift: tuple[int, ...] = ()
     """Each hidden layer's :func:`_split_shift` (0: one product)."""
+    integer: tuple[Tensor | None, ...] = ()
+    """Each hidden layer's :func:`_integer_weight` (``None``: a float product)."""
 
 
 def derive(snn: SNN) -> Derived:
@@ -274,7 +305,8 @@ def derive(snn: SNN) -> Derived:
                    hidden=tuple(_hidden_weight(snn, la) for la in hidden),
                    out=snn.layers[-1].weight.to(torch.float64),
                    membrane=tuple(_hidden_dtype(snn, la) for la in hidden),
-                   shift=tuple(_split_shift(snn, la) for la in hidden))
+                   shift=tuple(_split_shift(snn, la) for la in hidden),
+                   integer=tuple(_integer_weight(snn, la) for la in hidden))
 
 
 CHUNK_ELEMENTS = 2**21
@@ -330,10 +362,13 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count.contiguous()]
     batch = x.shape[0]
-    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift))
-    for i, (layer, w, membrane, shift) in enumerate(hidden):
-        flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
-        current = _apply(layer, flat, w)
+    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift, d.integer))
+    for i, (layer, w, membrane, shift, integer) in enumerate(hidden):
+        if integer is not None and T * batch >= INT8_MIN_ROWS:  # int32 sums (_integer_weight)
+            current = torch._int_mm(spikes.reshape(T * batch, -1).to(torch.int8), integer)
+        else:
+            flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
+            current = _apply(layer, flat, w)
         if shift:  # H·2^s + L, exact in float64 (see _split_shift)
             k = current.shape[1] // 2
             current = current[:, :k].double().mul_(2.0**shift).add_(current[:, k:])
