@@ -23,7 +23,8 @@ the same inputs:
   constant current (in float64, so that the peers' step-by-step sums meet rivc's exact closed
   form), the rest by the previous layer's spikes. Install
   them beside torch without letting pip replace it, e.g.
-  ``pip install --no-deps snntorch==1.0.0 spikingjelly==2.0.0 sinabs==3.1.3``; they are not
+  ``pip install --no-deps snntorch==1.0.0 spikingjelly==2.0.0 sinabs==3.1.3`` and then
+  ``pip install loguru tqdm pbr`` (their small dependencies); they are not
   a CI requirement. Each peer's spike counts are checked equal to rivc's before it is timed.
 
 Contenders are interleaved over ``--rounds`` rounds; medians (ms per call), ranges, and ratios

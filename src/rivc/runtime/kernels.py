@@ -109,12 +109,14 @@ def warn_failed(what: str, err: Exception) -> None:
 
 
 def first_layer_steps(c: Tensor, prev: Tensor, t0: Tensor, v0: Tensor, steps: int,
-                      strict: bool) -> tuple[Tensor, Tensor]:
+                      strict: bool, spike_dtype: torch.dtype = torch.float32
+                      ) -> tuple[Tensor, Tensor]:
     """Steps ``t0 + 1 … t0 + steps`` of layer 1 with reset by subtraction (ϑ = 1) for constant
     currents ``c[M]`` (float32): ``(spikes [steps, M] float32, N(t0 + steps) [M] float64)``,
     from ``N(t) = clip(⌊t·c + v0⌋, 0, t)`` (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``)
     in float64, ``s(t) = N(t) − N(t−1)``; ``prev`` is ``N(t0)``, ``t0`` and ``v0`` float64
-    scalar tensors (``t0 + j`` is a whole number, exact)."""
+    scalar tensors (``t0 + j`` is a whole number, exact). The spikes come in ``spike_dtype``
+    (int8 for a next layer that multiplies in int8)."""
     c64 = c.to(torch.float64)
     if not strict:  # ⌊t·c + v0⌋ ≥ 0 for c ≥ 0: clip c below once, not N(t) each step
         c64 = torch.clamp(c64, min=0.0)
@@ -124,13 +126,14 @@ def first_layer_steps(c: Tensor, prev: Tensor, t0: Tensor, v0: Tensor, steps: in
         n = c64 * t + v0
         n = (torch.minimum(torch.clamp(torch.ceil(n) - 1.0, min=0.0), t) if strict
              else torch.minimum(torch.floor(n), t))  # v0 near 1 can round to t + 1
-        out.append((n - prev).to(torch.float32))
+        out.append((n - prev).to(spike_dtype))
         prev = n
     return torch.stack(out), prev
 
 
 def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, strict: bool,
-             subtract: bool, trains: bool) -> tuple[Tensor | None, Tensor, Tensor]:
+             subtract: bool, trains: bool, spike_dtype: torch.dtype = torch.float32
+             ) -> tuple[Tensor | None, Tensor, Tensor]:
     """IF neurons driven by ``current[steps, M]`` from membranes ``v[M]`` and spike counts
     ``count[M]`` (float32): ``(spikes [steps, M] float32 or None when not ``trains``, counts,
     membranes)``; the recurrence of :func:`rivc.runtime.simulate.if_layer` in ``v``'s dtype
@@ -145,7 +148,7 @@ def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, stric
         s32 = s.to(torch.float32)
         count = count + s32
         if trains:
-            out.append(s32)
+            out.append(s32 if spike_dtype == torch.float32 else s.to(spike_dtype))
     return (torch.stack(out) if trains else None), count, v
 
 
@@ -228,10 +231,12 @@ class _MemoryOrder:
         return full.permute([*range(lead), *(lead + self.rest.index(i) for i in dims)])
 
 
-def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
+def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool,
+                         spike_dtype: torch.dtype = torch.float32
                          ) -> tuple[Tensor, Tensor] | None:
     """:func:`first_layer_steps` compiled, on ``c`` of any shape, over the T steps in
-    :func:`blocks`: ``(spikes [T, *c.shape], counts [*c.shape])``; ``None`` if the compile
+    :func:`blocks`: ``(spikes [T, *c.shape] in spike_dtype, counts [*c.shape] float32)``;
+    ``None`` if the compile
     failed, or for fewer than :data:`FIRST_MIN` currents (the eager closed form is a handful
     of calls, cheaper than a compiled call's entry)."""
     if c.numel() < FIRST_MIN:
@@ -242,7 +247,8 @@ def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
     parts = []
     for t0, steps in blocks(timesteps):
         t0_ = _scalar(float(t0), torch.float64, c.device)
-        out = _call(first_layer_steps, order.flat, (prev, t0_, v0_), steps, strict)
+        out = _call(first_layer_steps, order.flat, (prev, t0_, v0_), steps, strict,
+                    spike_dtype)
         if out is None:
             return None
         spikes, prev = out
@@ -252,10 +258,12 @@ def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool
 
 
 def compiled_if(current: Tensor, threshold: float, v0: float, strict: bool, subtract: bool,
-                trains: bool, membrane: torch.dtype | None = None
+                trains: bool, membrane: torch.dtype | None = None,
+                spike_dtype: torch.dtype = torch.float32
                 ) -> tuple[Tensor | None, Tensor] | None:
     """:func:`if_steps` compiled, on ``current[T, ...]`` of any shape, over the T steps in
-    :func:`blocks`, the membrane in ``membrane`` (default: the current's dtype); ``None`` if
+    :func:`blocks`, the membrane in ``membrane`` (default: the current's dtype; an int32
+    current enters it exactly), the spike trains in ``spike_dtype``; ``None`` if
     the compile failed, or for fewer than :data:`IF_MIN` neurons × observations and
     :data:`IF_MIN_STEPS` timesteps."""
     if current[0].numel() < IF_MIN and current.shape[0] < IF_MIN_STEPS:
@@ -269,7 +277,7 @@ def compiled_if(current: Tensor, threshold: float, v0: float, strict: bool, subt
     parts = []
     for t0, steps in blocks(current.shape[0]):
         out = _call(if_steps, flat[t0 : t0 + steps], (v, count, theta), strict, subtract,
-                    trains)
+                    trains, spike_dtype)
         if out is None:
             return None
         spikes, count, v = out

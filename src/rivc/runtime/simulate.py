@@ -357,14 +357,18 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     c = _apply(snn.layers[0], x, d.first)
     if len(snn.layers) > 2 and snn.layers[1].kind == "conv":  # see _layout
         c = c.contiguous(memory_format=torch.channels_last)
-    first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict)
+    batch = x.shape[0]
+    # the layers that multiply in int8 (_integer_weight) read int8 spikes, written so by the
+    # kernels of the layers before them
+    int8 = [w if w is not None and T * batch >= INT8_MIN_ROWS else None for w in d.integer]
+    reads = [torch.float32 if w is None else torch.int8 for w in int8] + [torch.float32]
+    first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict, reads[0])
              if fast and rule.reset == "subtract" else None)
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count.contiguous()]
-    batch = x.shape[0]
-    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift, d.integer))
+    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift, int8))
     for i, (layer, w, membrane, shift, integer) in enumerate(hidden):
-        if integer is not None and T * batch >= INT8_MIN_ROWS:  # int32 sums (_integer_weight)
+        if integer is not None:  # int8 spikes × int8 σW, int32 sums
             current = torch._int_mm(spikes.reshape(T * batch, -1).to(torch.int8), integer)
         else:
             flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
@@ -375,7 +379,7 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
         current = current.reshape(T, batch, *current.shape[1:])
         done = (kernels.compiled_if(current, float(layer.grid), rule.v0, rule.strict,
                                     rule.reset == "subtract", trains=i < len(hidden) - 1,
-                                    membrane=membrane)
+                                    membrane=membrane, spike_dtype=reads[i + 1])
                 if fast else None)
         if done is not None:
             spikes, count = done
