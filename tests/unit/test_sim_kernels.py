@@ -339,11 +339,11 @@ def test_16_bit_weights_split_in_two_exact_float32_products(compile_on, monkeypa
 
 
 @pytest.mark.parametrize("neuron", ["rate-exact", "paper"])
-def test_int8_products_give_the_float_spikes(neuron, monkeypatch):
-    """Fully connected hidden layers whose σ·W are whole numbers within ±127 multiply spikes in
-    int8 with int32 sums: the same whole-number currents as the float product, so the same
-    spikes, compiled or not; a conv layer, weights past ±127 and float weights keep the float
-    product."""
+def test_8_bit_products_give_the_float_spikes(neuron, monkeypatch):
+    """Hidden layers whose σ·W are whole numbers within ±127 multiply spikes in 8 bits with
+    int32 sums (fully connected: int8 matmul; convolutions: oneDNN's uint8 × int8): the same
+    whole-number currents as the float product, so the same spikes, compiled or not; weights
+    past ±127 and float weights keep the float product."""
     from rivc.runtime.snn import SNN
 
     # exact on any CPU; only where it is used by default depends on speed
@@ -355,9 +355,14 @@ def test_int8_products_give_the_float_spikes(neuron, monkeypatch):
         (mlp(3, (30, 20), 2, bits=4, sigma=2.0), torch.randn(64, 3), [True]),
         (mlp(3, (30, 20), 2, bits=8), torch.randn(64, 3), [False]),  # up to 255
         (mlp(3, (30, 20), 2, bits=32), torch.randn(64, 3), [False]),  # float weights
+        # a strided, padded hidden convolution (uint8 spikes), an FC layer reading its
+        # channels-last spikes, then a second FC layer
+        (cnn((3, 20, 20), 4, bits=4, convs=((4, 5, 2, 0), (8, 3, 2, 1)), hidden=(32, 16),
+             input_scale=1 / 255), torch.randint(0, 256, (3, 3, 20, 20)).to(torch.uint8),
+         [True, True, True]),
         (cnn((3, 20, 20), 4, bits=4, convs=((4, 5, 2, 1), (8, 3, 1, 0)), hidden=(32,),
              input_scale=1 / 255), torch.randint(0, 256, (9, 3, 20, 20)).to(torch.uint8),
-         [False, True]),  # the FC layer reads the channels-last conv's spikes
+         [True, True]),
     ]
     for k, (net, obs, integer) in enumerate(cases):
         snn = convert(net, neuron=neuron)

@@ -24,7 +24,7 @@ How it is computed, and why it is exact:
   weights (16 bits) are split in two float32 products whose float64 sum is exact. A fully
   connected layer whose ``σ·W`` are whole numbers within ±127 (up to 7-bit weights at σ = 1)
   multiplies on the CPU in int8 with int32 sums (``torch._int_mm``): the same whole numbers,
-  several times faster (:func:`_integer_weight`).
+  several times faster (:class:`IntegerProduct`; convolutions likewise, in uint8).
 - Time is folded into the batch: each layer's input currents for all timesteps come from one
   matmul / convolution over ``[T·N, ...]``; only the membrane update loops over the T steps,
   vectorized over every neuron and observation.
@@ -249,29 +249,69 @@ def _hidden_weight(snn: SNN, layer: SNNLayer) -> Tensor:
 
 
 INTEGER_PRODUCTS = True
-"""Whether fully connected layers may multiply in int8 (:func:`_integer_weight`)."""
-INT8_MIN_ROWS = 128
-"""Timesteps × observations from which the int8 product pays for its conversions (below, at
-T = 15 and one to four observations, it measured 0.9–1.1× the float32 one)."""
+"""Whether hidden layers may multiply in 8-bit integers (:class:`IntegerProduct`)."""
 _INT8_CPUS = ("AVX512",)
-"""torch CPU capabilities where int8 products were measured faster than float32 ones (AVX-512
-with VNNI / AMX here: 3.7× on 8 190 × 256 × 256); elsewhere the float32 product runs."""
+"""torch CPU capabilities where the 8-bit products were measured faster than float32 ones
+(AVX-512 with VNNI / AMX here: 3.7× for an 8 190 × 256 × 256 matmul, 4–10× for the paper
+CNN's hidden convolutions); elsewhere the float32 products run."""
 
 
-def _integer_weight(snn: SNN, layer: SNNLayer) -> Tensor | None:
-    """``σ·W`` as an int8 ``[fan_in, out]`` matrix, or ``None``: for a fully connected hidden
-    layer on the CPU whose ``σ·W`` are whole numbers within ±127. Its inputs are spikes (0 or
-    1), so ``torch._int_mm`` sums whole numbers in int32, exactly, as the float32 product does
-    (every partial sum is a whole number below 2^22 there): the same current, from oneDNN's
-    int8 kernels (VNNI, AMX), which run it several times faster than float32."""
-    if (not INTEGER_PRODUCTS or layer.kind != "linear" or layer.weight.device.type != "cpu"
+@dataclass(frozen=True)
+class IntegerProduct:
+    """One hidden layer's ``σ·W`` for an exact 8-bit product: the inputs are spikes (0 or 1),
+    the weights whole numbers within ±127, the sums int32 — the same whole numbers the float32
+    product gives (every partial sum is below 2^22 there), from oneDNN's int8 kernels (VNNI,
+    AMX), several times faster. A fully connected layer is ``torch._int_mm`` of int8 spikes
+    and an int8 ``[fan_in, out]`` matrix; a convolution is oneDNN's quantized convolution of
+    uint8 spikes (channels-last) with scales 1 and zero points 0, its output in float32."""
+
+    weight: Tensor
+    """int8 ``[fan_in, out]`` (linear), or oneDNN's packed int8 convolution weight."""
+    spike_dtype: torch.dtype
+    """What the layer reads: int8 spikes (linear) or uint8 (conv)."""
+    conv: tuple = ()
+    """(ones, zeros, stride, padding) of a convolution."""
+
+    def __call__(self, spikes: Tensor) -> Tensor:
+        """The current of ``spikes[T·N, ...]``: int32 (linear) or float32 (conv)."""
+        if not self.conv:
+            return torch._int_mm(spikes.reshape(spikes.shape[0], -1).to(torch.int8),
+                                 self.weight)
+        ones, zeros, stride, padding = self.conv
+        x = spikes.to(torch.uint8).contiguous(memory_format=torch.channels_last)
+        return torch.ops.onednn.qconv2d_pointwise(x, 1.0, 0, self.weight, ones, zeros, None,
+                                                  stride, padding, [1, 1], 1, 1.0, 0,
+                                                  torch.float32, "none", [], "")
+
+
+def _pair(v) -> list[int]:
+    return [int(v), int(v)] if isinstance(v, int) else [int(x) for x in v]
+
+
+def _integer_product(snn: SNN, layer: SNNLayer) -> IntegerProduct | None:
+    """The layer's :class:`IntegerProduct`, or ``None`` (a float product): on the CPU, for
+    whole-number ``σ·W`` within ±127 whose one-step current is exact in float32."""
+    if (not INTEGER_PRODUCTS or layer.weight.device.type != "cpu"
             or torch.backends.cpu.get_cpu_capability() not in _INT8_CPUS
-            or not hasattr(torch, "_int_mm") or _split_shift(snn, layer)):
+            or _product_dtype(snn, layer) != torch.float32):
         return None
     w = snn.sigma * layer.weight.to(torch.float64)
     if float(w.abs().max()) > 127 or not torch.equal(w, w.round()):
         return None
-    return w.to(torch.int8).t().contiguous()
+    w8 = w.to(torch.int8)
+    try:
+        if layer.kind == "linear":
+            return IntegerProduct(weight=w8.t().contiguous(), spike_dtype=torch.int8)
+        out = w8.shape[0]
+        ones, zeros = torch.ones(out), torch.zeros(out, dtype=torch.int64)
+        stride, padding = _pair(layer.stride), _pair(layer.padding)
+        packed = torch.ops.onednn.qconv_prepack(
+            w8.contiguous(memory_format=torch.channels_last), ones, 1.0, 0, stride, padding,
+            [1, 1], 1, None)
+        return IntegerProduct(weight=packed, spike_dtype=torch.uint8,
+                              conv=(ones, zeros, stride, padding))
+    except (AttributeError, RuntimeError, NotImplementedError):  # a build without them
+        return None
 
 
 def _layout(layer: SNNLayer, weight: Tensor) -> Tensor:
@@ -294,8 +334,8 @@ class Derived:
     """Each hidden layer's membrane dtype (its weight's dtype is that of its product)."""
     shift: tuple[int, ...] = ()
     """Each hidden layer's :func:`_split_shift` (0: one product)."""
-    integer: tuple[Tensor | None, ...] = ()
-    """Each hidden layer's :func:`_integer_weight` (``None``: a float product)."""
+    integer: tuple[IntegerProduct | None, ...] = ()
+    """Each hidden layer's :class:`IntegerProduct` (``None``: a float product)."""
 
 
 def derive(snn: SNN) -> Derived:
@@ -306,7 +346,7 @@ def derive(snn: SNN) -> Derived:
                    out=snn.layers[-1].weight.to(torch.float64),
                    membrane=tuple(_hidden_dtype(snn, la) for la in hidden),
                    shift=tuple(_split_shift(snn, la) for la in hidden),
-                   integer=tuple(_integer_weight(snn, la) for la in hidden))
+                   integer=tuple(_integer_product(snn, la) for la in hidden))
 
 
 CHUNK_ELEMENTS = 2**21
@@ -358,18 +398,17 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
     if len(snn.layers) > 2 and snn.layers[1].kind == "conv":  # see _layout
         c = c.contiguous(memory_format=torch.channels_last)
     batch = x.shape[0]
-    # the layers that multiply in int8 (_integer_weight) read int8 spikes, written so by the
-    # kernels of the layers before them
-    int8 = [w if w is not None and T * batch >= INT8_MIN_ROWS else None for w in d.integer]
-    reads = [torch.float32 if w is None else torch.int8 for w in int8] + [torch.float32]
+    # the layers that multiply in 8 bits (IntegerProduct) read int8 / uint8 spikes, written
+    # so by the kernels of the layers before them
+    reads = [torch.float32 if w is None else w.spike_dtype for w in d.integer] + [torch.float32]
     first = (kernels.compiled_first_layer(c, T, rule.v0, rule.strict, reads[0])
              if fast and rule.reset == "subtract" else None)
     spikes, count = first if first is not None else first_layer_spikes(c, T, rule)
     counts = [count.contiguous()]
-    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift, int8))
+    hidden = list(zip(snn.layers[1:-1], d.hidden, d.membrane, d.shift, d.integer))
     for i, (layer, w, membrane, shift, integer) in enumerate(hidden):
-        if integer is not None:  # int8 spikes × int8 σW, int32 sums
-            current = torch._int_mm(spikes.reshape(T * batch, -1).to(torch.int8), integer)
+        if integer is not None:  # 8-bit spikes × 8-bit σW, int32 sums
+            current = integer(spikes.reshape(T * batch, *spikes.shape[2:]))
         else:
             flat = spikes.to(w.dtype).reshape(T * batch, *spikes.shape[2:])
             current = _apply(layer, flat, w)
@@ -384,6 +423,8 @@ def _simulate(snn: SNN, obs: Tensor, fast: bool = False) -> SimResult:
         if done is not None:
             spikes, count = done
         else:
+            if current.dtype == torch.int32:  # one conversion, not one per step
+                current = current.to(membrane)
             spikes = if_layer(current, float(layer.grid), rule, membrane)
             count = spikes.sum(0)
         counts.append(count.contiguous())  # whatever layout the layer ran in
