@@ -14,7 +14,9 @@ the same inputs:
   ``kernels.AUTO_MIN_SECONDS`` in the eager simulation;
 - ``floor``: the least dense work an exact simulation needs, "hoisted": layer 1's product once,
   every hidden layer's product on the T-folded batch, the output on the counts — no neuron
-  dynamics at all (the spike trains fed to it are the simulator's own);
+  dynamics at all (the spike trains fed to it are the simulator's own), the products in
+  float32 as a peer or rivc 0.2 would run them; rivc's 8-bit integer products
+  (``simulate.IntegerProduct``, AVX-512 CPUs) can go below it;
 - ``snntorch``, ``spikingjelly``, ``sinabs``: each installed peer set up with the same rule
   (IF, reset by subtraction, threshold ϑ_l, initial membrane ϑ_l/2, fire on ``v ≥ ϑ``), layer
   after layer the way their multi-step modes run (SpikingJelly ``step_mode="m"``, sinabs on

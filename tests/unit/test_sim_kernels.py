@@ -2,6 +2,7 @@
 for bit: on both rules and a strict rule with subtraction, at ties, in float32 and float64,
 small and large layers; and a whole simulation, compiled or not, is the same."""
 
+import copy
 import importlib
 import os
 import subprocess
@@ -378,4 +379,7 @@ def test_8_bit_products_give_the_float_spikes(neuron, monkeypatch):
             want = S.simulate(floats, obs)
             assert sum(float(c.sum()) for c in want.counts[1:]) > 0
             assert _same(S.simulate(snn, obs), want)
+        # no observations, and a copy of a simulated SNN (oneDNN's packed weights stay out)
+        assert S.simulate(snn, obs[:0]).p.shape == (0, snn.n_actions)
+        assert _same(S.simulate(copy.deepcopy(snn), obs), want)
     kernels.set_compile("auto")

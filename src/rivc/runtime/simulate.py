@@ -275,17 +275,12 @@ class IntegerProduct:
     def __call__(self, spikes: Tensor) -> Tensor:
         """The current of ``spikes[T·N, ...]``: int32 (linear) or float32 (conv)."""
         if not self.conv:
-            return torch._int_mm(spikes.reshape(spikes.shape[0], -1).to(torch.int8),
-                                 self.weight)
+            return torch._int_mm(spikes.flatten(1).to(torch.int8), self.weight)
         ones, zeros, stride, padding = self.conv
         x = spikes.to(torch.uint8).contiguous(memory_format=torch.channels_last)
         return torch.ops.onednn.qconv2d_pointwise(x, 1.0, 0, self.weight, ones, zeros, None,
                                                   stride, padding, [1, 1], 1, 1.0, 0,
                                                   torch.float32, "none", [], "")
-
-
-def _pair(v) -> list[int]:
-    return [int(v), int(v)] if isinstance(v, int) else [int(x) for x in v]
 
 
 def _integer_product(snn: SNN, layer: SNNLayer) -> IntegerProduct | None:
@@ -296,6 +291,8 @@ def _integer_product(snn: SNN, layer: SNNLayer) -> IntegerProduct | None:
             or _product_dtype(snn, layer) != torch.float32):
         return None
     w = snn.sigma * layer.weight.to(torch.float64)
+    # ±127, never −128: oneDNN's int8 kernels on AVX-512 CPUs without VNNI give wrong sums
+    # for −128 weights (seen: 64 spikes × −128 summed to 0), and are exact within ±127
     if float(w.abs().max()) > 127 or not torch.equal(w, w.round()):
         return None
     w8 = w.to(torch.int8)
@@ -304,7 +301,7 @@ def _integer_product(snn: SNN, layer: SNNLayer) -> IntegerProduct | None:
             return IntegerProduct(weight=w8.t().contiguous(), spike_dtype=torch.int8)
         out = w8.shape[0]
         ones, zeros = torch.ones(out), torch.zeros(out, dtype=torch.int64)
-        stride, padding = _pair(layer.stride), _pair(layer.padding)
+        stride, padding = [layer.stride] * 2, [layer.padding] * 2
         packed = torch.ops.onednn.qconv_prepack(
             w8.contiguous(memory_format=torch.channels_last), ones, 1.0, 0, stride, padding,
             [1, 1], 1, None)

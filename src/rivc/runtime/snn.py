@@ -166,6 +166,13 @@ class SNN(Artifact):
         equal to another with the same weights whatever has been cached)."""
         return derive(self)
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave the derived weights out (they are derived again; oneDNN's
+        packed convolution weights cannot be copied)."""
+        state = dict(self.__dict__)
+        state.pop("derived", None)
+        return state
+
     @property
     def neuron_rule(self) -> IFNeuron:
         return get_neuron(self.neuron)
