@@ -126,7 +126,7 @@ def first_layer_steps(c: Tensor, prev: Tensor, t0: Tensor, v0: Tensor, steps: in
         n = c64 * t + v0
         n = (torch.minimum(torch.clamp(torch.ceil(n) - 1.0, min=0.0), t) if strict
              else torch.minimum(torch.floor(n), t))  # v0 near 1 can round to t + 1
-        out.append((n - prev).to(spike_dtype))
+        out.append((n - prev).to(torch.float32).to(spike_dtype))  # via float32: vectorized
         prev = n
     return torch.stack(out), prev
 
@@ -148,7 +148,7 @@ def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, stric
         s32 = s.to(torch.float32)
         count = count + s32
         if trains:
-            out.append(s32 if spike_dtype == torch.float32 else s.to(spike_dtype))
+            out.append(s32 if spike_dtype == torch.float32 else s32.to(spike_dtype))
     return (torch.stack(out) if trains else None), count, v
 
 
