@@ -250,16 +250,14 @@ class _Compiled:
         patches = {"layout_optimization": False}
         standalone = getattr(torch._inductor, "standalone_compile", None)
         if standalone is None:
-            fn = torch.compile(torch.no_grad()(self._flat), dynamic=False, fullgraph=True,
-                               options=patches)
-            return lambda *a: fn(*a)
+            return torch.compile(torch.no_grad()(self._flat), dynamic=False, fullgraph=True,
+                                 options=patches)
         from torch.fx.experimental.proxy_tensor import make_fx
 
         with torch.no_grad():
             gm = make_fx(self._flat)(*args)
-        art = standalone(gm, args, dynamic_shapes="from_example_inputs",
-                         options={"config_patches": patches})
-        return art
+        return standalone(gm, args, dynamic_shapes="from_example_inputs",
+                          options={"config_patches": patches})
 
     def __call__(self, ws, ts, rs, obs, actions, y):
         held = [t for t in ts if t is not None]

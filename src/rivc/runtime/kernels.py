@@ -112,7 +112,7 @@ def first_layer_steps(c: Tensor, prev: Tensor, t0: Tensor, v0: Tensor, steps: in
                       strict: bool, spike_dtype: torch.dtype = torch.float32
                       ) -> tuple[Tensor, Tensor]:
     """Steps ``t0 + 1 … t0 + steps`` of layer 1 with reset by subtraction (ϑ = 1) for constant
-    currents ``c[M]`` (float32): ``(spikes [steps, M] float32, N(t0 + steps) [M] float64)``,
+    currents ``c[M]`` (float32): ``(spikes [steps, M], N(t0 + steps) [M] float64)``,
     from ``N(t) = clip(⌊t·c + v0⌋, 0, t)`` (``≥``) or ``clip(⌈t·c + v0⌉ − 1, 0, t)`` (``>``)
     in float64, ``s(t) = N(t) − N(t−1)``; ``prev`` is ``N(t0)``, ``t0`` and ``v0`` float64
     scalar tensors (``t0 + j`` is a whole number, exact). The spikes come in ``spike_dtype``
@@ -135,7 +135,7 @@ def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, stric
              subtract: bool, trains: bool, spike_dtype: torch.dtype = torch.float32
              ) -> tuple[Tensor | None, Tensor, Tensor]:
     """IF neurons driven by ``current[steps, M]`` from membranes ``v[M]`` and spike counts
-    ``count[M]`` (float32): ``(spikes [steps, M] float32 or None when not ``trains``, counts,
+    ``count[M]`` (float32): ``(spikes [steps, M] in spike_dtype or None when not ``trains``, counts,
     membranes)``; the recurrence of :func:`rivc.runtime.simulate.if_layer` in ``v``'s dtype
     (a float32 current enters a float64 membrane exactly), ``threshold`` ϑ a scalar tensor of
     that dtype."""
@@ -148,7 +148,7 @@ def if_steps(current: Tensor, v: Tensor, count: Tensor, threshold: Tensor, stric
         s32 = s.to(torch.float32)
         count = count + s32
         if trains:
-            out.append(s32 if spike_dtype == torch.float32 else s32.to(spike_dtype))
+            out.append(s32.to(spike_dtype))  # from float32: vectorized
     return (torch.stack(out) if trains else None), count, v
 
 
@@ -236,9 +236,8 @@ def compiled_first_layer(c: Tensor, timesteps: int, v0: float, strict: bool,
                          ) -> tuple[Tensor, Tensor] | None:
     """:func:`first_layer_steps` compiled, on ``c`` of any shape, over the T steps in
     :func:`blocks`: ``(spikes [T, *c.shape] in spike_dtype, counts [*c.shape] float32)``;
-    ``None`` if the compile
-    failed, or for fewer than :data:`FIRST_MIN` currents (the eager closed form is a handful
-    of calls, cheaper than a compiled call's entry)."""
+    ``None`` if the compile failed, or for fewer than :data:`FIRST_MIN` currents (the eager
+    closed form is a handful of calls, cheaper than a compiled call's entry)."""
     if c.numel() < FIRST_MIN:
         return None
     order = _MemoryOrder(c, 0)
