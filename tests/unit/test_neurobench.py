@@ -1,6 +1,6 @@
-"""NeuroBench's metrics of θs (rivc.deploy.neurobench), against rivc's own counts by hand.
+"""NeuroBench's metrics of θs (rivc.learn.neurobench), against rivc's own counts by hand.
 
-What must hold (module docstring of rivc.deploy.neurobench):
+What must hold (module docstring of rivc.learn.neurobench):
 
 - The NeuroBench view fires rivc's spikes: run by ``neurobench.models.SNNTorchModel`` for T steps,
   NeuroBench's own neuron hooks record, per hidden layer and observation, the spike counts of
@@ -23,7 +23,7 @@ import torch
 
 pytest.importorskip("neurobench")
 
-from rivc.deploy import neurobench as nbm  # noqa: E402
+from rivc.learn import neurobench as nbm  # noqa: E402
 from rivc.deploy.report import (  # noqa: E402
     neurobench_markdown,
     neurobench_section,
@@ -229,3 +229,45 @@ def test_without_the_extra_the_report_says_what_to_install(monkeypatch):
     assert "pip install 'rivc[neurobench]'" in section["error"] and "rows" not in section
     assert section["score"]["episodes"] == 2  # the score needs no NeuroBench
     assert "Not run:" in "\n".join(neurobench_markdown(section))
+
+
+def test_a_runs_metrics_carry_neurobench_every_n_iterations(tmp_path):
+    """``rivc train --neurobench 2``: rows 0 and 2 (every 2nd, and the last) carry NeuroBench's
+    metrics of that iteration's θs on the states it collected; row 1 none. The last row's
+    activation sparsity is 1 − Σ spikes / (T · hidden neurons) of the saved policy on those
+    states, and its Effective_ACs rivc's count over the non-zero synapses."""
+    import numpy as np
+
+    from rivc.learn.config import preset
+    from rivc.learn.run import latest_checkpoint, read_metrics, train
+    from rivc.runtime.formats import load_policy_file
+
+    cfg = preset("tiny", iterations=3, neurobench=2)
+    run = train(cfg, tmp_path / "run", progress=lambda s: None)
+    rows = read_metrics(run)
+    keys = set(nbm.ITERATION_KEYS.values())
+    assert [keys <= set(r) for r in rows] == [True, False, True]
+    buf = np.load(latest_checkpoint(run) / "buffer.npz", allow_pickle=False)
+    obs = torch.as_tensor(buf["obs"][buf["policy_version"] == 2])
+    assert len(obs) <= nbm.ITERATION_STATES
+    snn = load_policy_file(run / "snn_policy.safetensors")
+    own = nbm.rivc_counts(snn, obs)
+    last = rows[-1]
+    assert last["nb_activation_sparsity"] == pytest.approx(own["activation_sparsity"], abs=1e-12)
+    assert last["nb_effective_acs"] == pytest.approx(own["nonzero_synaptic_ops"], rel=1e-9)
+    assert last["nb_connection_sparsity"] == pytest.approx(own["connection_sparsity"], abs=1e-4)
+
+
+def test_neurobench_in_a_run_needs_the_extra_before_anything_is_written(tmp_path, monkeypatch):
+    from rivc.extras import MissingExtra
+    from rivc.learn.config import preset
+    from rivc.learn.run import train
+
+    def missing():
+        raise MissingExtra("neurobench is not installed")
+
+    monkeypatch.setattr(nbm, "_packages", missing)
+    with pytest.raises(MissingExtra, match="neurobench"):
+        train(preset("tiny", neurobench=1), tmp_path / "run",
+              progress=lambda s: None)
+    assert not (tmp_path / "run").exists()

@@ -184,7 +184,7 @@ def test_a_qnn_whose_level_has_ties_is_still_refused_by_the_akida_builder():
 
 
 def test_neurobench_counts_a_post_quantized_weight_in_the_chips_bits():
-    from rivc.deploy.neurobench import _weight_bits, grid_bits
+    from rivc.learn.neurobench import _weight_bits, grid_bits
 
     torch.manual_seed(5)
     snn = post_quantize(mlp(4, (8,), 2, bits=32), None, profile="akd1000",

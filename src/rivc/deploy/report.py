@@ -21,7 +21,7 @@ Energy per action is ``ops × energy per op`` from :data:`ENERGY_PJ` (arithmetic
 traffic, which dominates on real hardware, is not in it): an estimate to compare the targets'
 arithmetic, not a measurement. The board's power meter, when present, is.
 
-NeuroBench's metrics of the SNN on the same states (:mod:`rivc.deploy.neurobench`, computed by
+NeuroBench's metrics of the SNN on the same states (:mod:`rivc.learn.neurobench`, computed by
 the ``neurobench`` package when the extra is installed), each beside rivc's own count with a
 note on where the definitions differ, and the closed-loop score of its CartPole example
 (mean, standard deviation and risk of the returns of ``score_episodes`` episodes).
@@ -111,7 +111,7 @@ def neurobench_section(cfg, snn, obs: Tensor, score_episodes: int, progress=prin
     """NeuroBench's metrics of ``snn`` on ``obs`` beside rivc's counts (``rows``; ``error``
     instead when the extra is missing) and the closed-loop score of ``score_episodes``
     episodes (``score``)."""
-    from rivc.deploy import neurobench as nbm
+    from rivc.learn import neurobench as nbm
     from rivc.extras import MissingExtra
 
     progress(f"closed-loop score: {score_episodes} episodes of the SNN policy")

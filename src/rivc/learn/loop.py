@@ -37,7 +37,8 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
     update = learner.update(iteration)
     t4 = time.perf_counter()
     returns = np.asarray(rollout.episode_returns, dtype=np.float64)
-    return collector.iteration_stats() | {
+    field = field_metrics(learner, rollout.transitions.obs, iteration)
+    return collector.iteration_stats() | field | {
         "iteration": iteration,
         "policy_version": artifact.version,
         "reward_mean": float(returns.mean()),
@@ -58,6 +59,21 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
     }
 
 
+def field_metrics(learner: Learner, states: np.ndarray, iteration: int) -> dict:
+    """NeuroBench's metrics of this iteration's θs on the states it collected, every
+    ``cfg.neurobench`` iterations and at the last (:func:`rivc.learn.neurobench.iteration_metrics`,
+    with the seconds they took as ``neurobench_s``); nothing when that setting is 0."""
+    cfg = learner.cfg
+    every = getattr(cfg, "neurobench", 0)
+    if not every or (iteration % every and iteration != cfg.iterations - 1):
+        return {}
+    from rivc.learn.neurobench import iteration_metrics
+
+    t0 = time.perf_counter()
+    row = iteration_metrics(learner.snn(), states)
+    return row | {"neurobench_s": time.perf_counter() - t0}
+
+
 def format_row(row: dict, total: int) -> str:
     agree = "  n/a" if row["agreement"] is None else f"{row['agreement']:.3f}"
     loss = "     n/a" if row["loss"] is None else f"{row['loss']:8.4f}"
@@ -67,4 +83,13 @@ def format_row(row: dict, total: int) -> str:
         f"agree {agree}  loss {loss}  "
         f"collect {row['collect_s']:5.2f}s  convert {row['convert_s']:5.3f}s  "
         f"update {row['update_s']:5.2f}s ({row['grad_steps_per_s']:.0f} steps/s)"
+        + _field_text(row)
     )
+
+
+def _field_text(row: dict) -> str:
+    """The NeuroBench columns of a row that has them (``--neurobench``), else nothing."""
+    if row.get("nb_activation_sparsity") is None:
+        return ""
+    return (f"  neurobench: sparsity {row['nb_activation_sparsity']:.3f}, "
+            f"{row['nb_effective_acs']:.0f} ACs, {row['nb_effective_macs']:.0f} MACs")

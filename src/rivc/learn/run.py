@@ -49,7 +49,11 @@ TB_SCALARS = {"reward/mean": "reward_mean", "reward/std": "reward_std",
               "agreement/rate": "agreement", "train/loss": "loss", "train/samples": "samples",
               "train/buffer_size": "buffer_size", "time/collect_s": "collect_s",
               "time/update_s": "update_s", "time/convert_s": "convert_s",
-              "time/grad_steps_per_s": "grad_steps_per_s"}
+              "time/grad_steps_per_s": "grad_steps_per_s",
+              "neurobench/activation_sparsity": "nb_activation_sparsity",
+              "neurobench/effective_acs": "nb_effective_acs",
+              "neurobench/effective_macs": "nb_effective_macs",
+              "neurobench/membrane_updates": "nb_membrane_updates"}
 """TensorBoard tag → metrics key; tags are grouped so that a grid of runs compares in one view
 (``tensorboard --logdir GRID``)."""
 
@@ -292,6 +296,10 @@ def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,
     collector = collector or _collector_for(cfg)  # a bad env or env option fails here,
     try:                                             # before anything is written
         check_buildable(cfg, collector.spaces())
+        if cfg.neurobench:  # a missing extra stops here, before the run directory exists
+            from rivc.learn.neurobench import check_available
+
+            check_available()
         run_dir = prepare_run_dir(run_dir)
     except BaseException:
         collector.close()

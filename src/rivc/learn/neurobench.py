@@ -75,7 +75,7 @@ from rivc.runtime.snn import SNN, SNNLayer
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-PURPOSE = "NeuroBench's metrics (rivc deploy report)"
+PURPOSE = "NeuroBench's metrics (rivc deploy report, rivc train --neurobench)"
 
 BATCH = 16
 """Observations per NeuroBench batch: its hooks keep every layer's input of every timestep of
@@ -298,6 +298,35 @@ def neurobench_metrics(snn: SNN, obs: Tensor, *, batch: int = BATCH) -> dict:
             "Effective_ACs": float(ops["Effective_ACs"]),
             "Dense": float(ops["Dense"]),
             "MembraneUpdates": float(results["MembraneUpdates"])}
+
+
+ITERATION_KEYS = {"ActivationSparsity": "nb_activation_sparsity",
+                  "Effective_ACs": "nb_effective_acs", "Effective_MACs": "nb_effective_macs",
+                  "MembraneUpdates": "nb_membrane_updates", "Footprint": "nb_footprint",
+                  "ConnectionSparsity": "nb_connection_sparsity"}
+"""NeuroBench metric → its key in a run's metrics row (``rivc train --neurobench N``)."""
+
+ITERATION_STATES = 256
+"""At most this many of an iteration's collected states are measured (evenly spaced)."""
+
+
+def check_available() -> None:
+    """Raise :class:`MissingExtra` now, before a run starts, when the extra is missing."""
+    _packages()
+
+
+def iteration_metrics(snn, states, *, limit: int = ITERATION_STATES) -> dict:
+    """NeuroBench's metrics of the iteration's θs on (up to ``limit``, evenly spaced) states it
+    collected, under the metrics-row keys of :data:`ITERATION_KEYS` (per observation, as in
+    :func:`neurobench_metrics`); every key ``None`` for a policy that is not a converted SNN
+    (R-STDP's net)."""
+    if not isinstance(snn, SNN) or len(states) == 0:
+        return dict.fromkeys(ITERATION_KEYS.values())
+    obs = torch.as_tensor(states)
+    if len(obs) > limit:
+        obs = obs[torch.linspace(0, len(obs) - 1, limit).round().long()]
+    m = neurobench_metrics(snn, obs)
+    return {key: m[name] for name, key in ITERATION_KEYS.items()}
 
 
 def _neurons(snn: SNN, obs: Tensor) -> list[int]:
