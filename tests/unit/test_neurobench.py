@@ -23,13 +23,13 @@ import torch
 
 pytest.importorskip("neurobench")
 
-from rivc.learn import neurobench as nbm  # noqa: E402
 from rivc.deploy.report import (  # noqa: E402
     neurobench_markdown,
     neurobench_section,
     snn_ops,
     to_markdown,
 )
+from rivc.learn import neurobench as nbm  # noqa: E402
 from rivc.runtime import kernels  # noqa: E402
 from rivc.runtime.inputs import InputEncoding  # noqa: E402
 from rivc.runtime.neuron import NEURONS  # noqa: E402

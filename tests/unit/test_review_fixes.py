@@ -45,8 +45,8 @@ def test_an_assignment_must_fit_the_edges_frame_limit():
 def test_a_neurobench_failure_is_a_line_of_the_report(monkeypatch):
     import torch
 
-    from rivc.learn import neurobench as nbm
     from rivc.deploy.report import neurobench_section
+    from rivc.learn import neurobench as nbm
     from rivc.learn.config import preset, resolve
     from rivc.runtime.snn import SNN, SNNLayer
 

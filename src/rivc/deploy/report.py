@@ -41,10 +41,10 @@ from rivc.learn.backends import chip_backends
 from rivc.learn.costs import (
     ENERGY_PJ,
     ENERGY_SOURCE,
-    fan_out_ops,
-    layer_geometry,
+    macs,
     median_latency,
     report_row,
+    snn_ops,
 )
 from rivc.runtime.snn import SNN
 
@@ -53,30 +53,6 @@ PAPER_TABLE3 = {
     "snn": {"device": "Akida AKD1000 (SNN)", "latency_ms": 40.0, "power_mw": 4.0},
 }
 """The paper's Table 3 (one action of the real robot)."""
-
-
-def _snn_layers(snn) -> list:
-    return [(la.kind, la.weight, la.stride, la.padding) for la in snn.layers]
-
-
-def macs(snn, obs_shape) -> int:
-    """Multiply-accumulates of one dense forward pass of the network (FPNN / QNN)."""
-    return sum(n_out * w[0].numel() for _, w, _, _, n_out in
-               layer_geometry(_snn_layers(snn), obs_shape))
-
-
-def snn_ops(snn, obs: Tensor) -> dict:
-    """Per action: layer 1's MACs and the synaptic operations of the later layers (mean over
-    ``obs``), from the simulation's spike counts."""
-    geo = layer_geometry(_snn_layers(snn), tuple(obs.shape[1:]))
-    counts = snn.spike_counts(obs)
-    first = geo[0][4] * geo[0][1][0].numel()
-    syn = torch.zeros(len(obs), dtype=torch.float64)
-    for (kind, w, stride, pad, _), c in zip(geo[1:], counts):
-        if kind == "linear" and c.dim() > 2:
-            c = c.flatten(1)
-        syn += fan_out_ops(kind, w, stride, pad, c)
-    return {"input_macs": int(first), "synaptic_ops": float(syn.mean())}
 
 
 def policy_rollout(cfg, snn, episodes: int, *, seed: int = 777, envs: int = 1):
@@ -111,8 +87,8 @@ def neurobench_section(cfg, snn, obs: Tensor, score_episodes: int, progress=prin
     """NeuroBench's metrics of ``snn`` on ``obs`` beside rivc's counts (``rows``; ``error``
     instead when the extra is missing) and the closed-loop score of ``score_episodes``
     episodes (``score``)."""
-    from rivc.learn import neurobench as nbm
     from rivc.extras import MissingExtra
+    from rivc.learn import neurobench as nbm
 
     progress(f"closed-loop score: {score_episodes} episodes of the SNN policy")
     from rivc.envs.registry import SPACES_TWIN

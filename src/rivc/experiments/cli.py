@@ -101,6 +101,11 @@ def run(args: argparse.Namespace) -> int:
                                       methods=tuple(args.methods) if args.methods else None,
                                       device=args.device, chip=chip, neuron=neuron)
         specs = list(dict.fromkeys(specs))
+        if chip:
+            from rivc.experiments.suites import chip_fallbacks
+
+            for line in chip_fallbacks(specs, chip):
+                log(line)
         try:
             run_grid(specs, args.out, workers=args.workers, ray_address=args.ray, progress=log)
         except RuntimeError as e:  # some runs failed: report the others, then say so

@@ -15,6 +15,8 @@ shared between experiments when they are the same run (:mod:`rivc.experiments.gr
 
 from __future__ import annotations
 
+import functools
+
 from rivc.experiments.grid import RunSpec
 
 EXPERIMENTS = ("methods", "bits", "agreement", "robot")
@@ -138,8 +140,22 @@ def _on_chip(name: str, scale: str, specs: list[RunSpec], chip: str) -> list[Run
 
 
 def _maps(spec: RunSpec, runtime: str) -> bool:
-    """Whether ``spec``'s net maps onto the chip (DRL2SNN's first-layer bias does not on
-    frames); a run that does not collects on the simulator, on the chip's grid."""
+    """Whether ``spec``'s net maps onto the chip (:func:`why_not_on_chip`)."""
+    return why_not_on_chip(spec, runtime) is None
+
+
+def why_not_on_chip(spec: RunSpec, runtime: str) -> str | None:
+    """Why ``spec``'s net does not map onto the chip of ``runtime`` (DRL2SNN's first-layer bias
+    does not on frames), or ``None`` when it does; a run that does not collects on the
+    simulator, on the chip's grid. Decided once per (preset, method, settings): the seed
+    does not change the net's structure."""
+    over = tuple(sorted((k, repr(v)) for k, v in spec.overrides.items()))
+    return _why_not(spec.preset, spec.method, spec.variant, over, runtime,
+                    RunSpec(spec.preset, spec.method, 0, spec.variant, dict(spec.overrides)))
+
+
+@functools.lru_cache(maxsize=256)
+def _why_not(preset, method, variant, over, runtime, spec: RunSpec) -> str | None:
     from rivc.learn.config import resolve
     from rivc.learn.learners import check_buildable
     from rivc.runtime.collector import task_spaces
@@ -147,9 +163,28 @@ def _maps(spec: RunSpec, runtime: str) -> bool:
     cfg = resolve(spec.config().replace(runtime=runtime))
     try:
         check_buildable(cfg, task_spaces(cfg.task))
-    except ValueError:
-        return False
-    return True
+    except ValueError as err:
+        return str(err)
+    return None
+
+
+def chip_fallbacks(specs: list[RunSpec], chip: str) -> list[str]:
+    """One line per (preset, method) of a chip grid that the chip's backend takes but whose
+    net does not map, so that it collects on the simulator: what it is and why."""
+    from rivc.learn.backends import chip_backends
+    from rivc.learn.methods import get_method
+
+    backend = chip_backends()[chip]
+    lines = {}
+    for s in specs:
+        if s.overrides.get("runtime") == backend.name or not backend.accepts(get_method(s.method)):
+            continue
+        why = why_not_on_chip(s, backend.name)
+        if why is not None:
+            lines.setdefault((s.preset, s.method, s.variant),
+                             f"{s.method} on {s.preset}: collected by rivc's simulator on the "
+                             f"{s.overrides.get('profile')} grid, not by the {chip} engine: {why}")
+    return list(lines.values())
 
 
 def _experiment_specs(name, scale, seeds, tasks, methods, chip=None) -> list[RunSpec]:

@@ -65,3 +65,27 @@ def report_row(target: str, latency_s: float | None, ops: str, energy_nj: float 
          note: str = "", power_mw: float | None = None) -> dict:
     return {"target": target, "latency_ms": None if latency_s is None else latency_s * 1e3,
             "ops": ops, "energy_nj": energy_nj, "power_mw": power_mw, "note": note}
+
+
+def _snn_layers(snn) -> list:
+    return [(la.kind, la.weight, la.stride, la.padding) for la in snn.layers]
+
+
+def macs(snn, obs_shape) -> int:
+    """Multiply-accumulates of one dense forward pass of the network (FPNN / QNN)."""
+    return sum(n_out * w[0].numel() for _, w, _, _, n_out in
+               layer_geometry(_snn_layers(snn), obs_shape))
+
+
+def snn_ops(snn, obs: Tensor) -> dict:
+    """Per action: layer 1's MACs and the synaptic operations of the later layers (mean over
+    ``obs``), from the simulation's spike counts."""
+    geo = layer_geometry(_snn_layers(snn), tuple(obs.shape[1:]))
+    counts = snn.spike_counts(obs)
+    first = geo[0][4] * geo[0][1][0].numel()
+    syn = torch.zeros(len(obs), dtype=torch.float64)
+    for (kind, w, stride, pad, _), c in zip(geo[1:], counts):
+        if kind == "linear" and c.dim() > 2:
+            c = c.flatten(1)
+        syn += fan_out_ops(kind, w, stride, pad, c)
+    return {"input_macs": int(first), "synaptic_ops": float(syn.mean())}

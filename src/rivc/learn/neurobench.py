@@ -367,7 +367,7 @@ def rivc_counts(snn: SNN, obs: Tensor) -> dict:
     operations over every and over the non-zero synapses, the FPNN's MACs, activation
     sparsity, membrane updates (T · hidden neurons), weights at their grid's bits (bytes)
     and the share of zero weights."""
-    from rivc.deploy.report import macs, snn_ops
+    from rivc.learn.costs import macs, snn_ops
 
     obs = torch.as_tensor(obs)
     counts = snn.spike_counts(obs)
