@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from rivc.experiments.suites import experiment_specs
+from rivc.experiments.suites import chip_fallbacks, experiment_specs
 from rivc.learn.run import read_metrics
 
 pytest.importorskip("akida")
@@ -34,6 +34,11 @@ def test_which_runs_collect_on_the_chip():
     for k in (("tiny", "fpnn-cvi"), ("tiny", "r-stdp"), ("tiny-visual-servo-akida", "drl2snn")):
         assert k in specs and k not in on_chip
     assert ("tiny-visual-servo-akida", "drl2snn-nobias") in on_chip
+    # the one that the chip's backend takes but whose net does not map is said, with why
+    lines = chip_fallbacks(experiment_specs("methods", scale="tiny", seeds=(0, 1), chip="akida"),
+                           "akida")
+    assert len(lines) == 2 and all(ln.startswith("drl2snn on tiny-") for ln in lines)
+    assert all("input channel" in ln and "simulator" in ln for ln in lines)
     with pytest.raises(ValueError, match="does not run on a chip"):
         experiment_specs("robot", scale="tiny", seeds=(0,), chip="akida")
     with pytest.raises(ValueError, match="chip must be one of"):
