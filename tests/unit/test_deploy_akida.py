@@ -138,3 +138,37 @@ def test_padding_only_where_akida_same_is_torch_symmetric():
               inputs=InputEncoding(scale=1 / 255), layer_bits=(3, 3, 3))
     with pytest.raises(AkidaError, match="stride 3"):
         plan(net, (3, 23, 23))
+
+
+class _Metrics(dict):
+    """A board's inference metrics as the engine gives them (``names`` and item access); no
+    board runs here, so its log is written out by hand."""
+
+    @property
+    def names(self):
+        return list(self)
+
+
+def test_the_board_power_figure_says_how_many_samples_back_it():
+    from types import SimpleNamespace as Event
+
+    from rivc.learn.akida_tools import MIN_POWER_SAMPLES, power_note, power_reading
+
+    # inference from t = 1000 to 2400 ms, 70 frames; the meter logged every 140 ms from 860 ms
+    metrics = _Metrics(inference_start=1000, inference_end=2400, inference_frames=70)
+    events = [Event(ts=860 + 140 * i, power=100.0 + i) for i in range(13)]
+    r = power_reading(metrics, events)
+    # in the window: ts 1000 .. 2400 → i = 1 .. 11; the first is dropped → i = 2 .. 11
+    assert r["samples"] == 10 and r["frames"] == 70 and r["duration_s"] == 1.4
+    assert r["power_mw"] == sum(100.0 + i for i in range(2, 12)) / 10 == 106.5
+    assert r["energy_uj_per_frame"] == pytest.approx(106.5 * 1.4 / 70 * 1e3)
+    assert "mean of 10 meter samples over 1.40 s" in power_note(r)
+    assert "rough" not in power_note(r)
+    short = power_reading(_Metrics(inference_start=1000, inference_end=1300,
+                                   inference_frames=5), events)
+    assert short["samples"] == 2 and f"fewer than {MIN_POWER_SAMPLES}" in power_note(short)
+    none = power_reading(_Metrics(inference_start=1000, inference_end=1100,
+                                  inference_frames=1), events)
+    assert none["power_mw"] is None and none["samples"] == 0
+    assert power_note(none).startswith("no power reading (0 samples")
+    assert power_reading(_Metrics(), events)["samples"] == 0

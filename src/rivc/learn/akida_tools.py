@@ -4,6 +4,7 @@ report rows (registered, without importing this module, by :mod:`rivc.learn.akid
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -98,8 +99,37 @@ def report_rows(qnet, obs: Tensor, obs1: Tensor, repeats: int, progress=print) -
     return rows
 
 
+POWER_METER_PERIOD_S = 0.14
+"""The AKD1000 board's power meter updates about every 140 ms: a power figure from a short
+inference rests on a sample or two."""
+MIN_POWER_SAMPLES = 10
+"""Power samples a board's figure should rest on; the board row runs one batched inference
+long enough for this many (about 1.4 s), and says when it got fewer."""
+
+
+def power_reading(metrics, events) -> dict:
+    """The board's power during its last inference, by the rule of ``akida.Statistics``
+    (the meter's events between ``inference_start`` and ``inference_end``, the first one
+    dropped), with the number of samples it rests on: ``{"power_mw", "samples",
+    "duration_s", "frames", "energy_uj_per_frame"}``; power and energy ``None`` below two
+    events in the window."""
+    names = getattr(metrics, "names", ())
+    if "inference_start" not in names:
+        return {"power_mw": None, "samples": 0, "duration_s": None, "frames": None,
+                "energy_uj_per_frame": None}
+    start, end = metrics["inference_start"], metrics["inference_end"]
+    frames, duration = metrics["inference_frames"], (end - start) / 1000
+    powers = [e.power for e in (events or ()) if start <= e.ts <= end][1:]
+    avg = sum(powers) / len(powers) if powers else None
+    energy = None if avg is None or not frames else avg * duration / frames * 1e3  # mW·s → µJ
+    return {"power_mw": avg, "samples": len(powers), "duration_s": duration, "frames": frames,
+            "energy_uj_per_frame": energy}
+
+
 def _board_row(policy: AkidaPolicy, obs1: Tensor, repeats: int, text: str) -> dict | None:
-    """The model on the first Akida device, with its power meter; ``None`` without a board."""
+    """The model on the first Akida device, with its power meter; ``None`` without a board.
+    The latency is the median of single calls; the power comes from one batched inference
+    of about ``MIN_POWER_SAMPLES`` meter periods, and the row says how many samples back it."""
     akida = __import__("akida")
     devices = akida.devices()
     if not devices:
@@ -112,9 +142,18 @@ def _board_row(policy: AkidaPolicy, obs1: Tensor, repeats: int, text: str) -> di
     except Exception:  # boards without a power meter (no soc) raise here
         pass
     lat = median_latency(on_chip, obs1, repeats)
-    stats = on_chip.model.statistics
-    powers = getattr(stats, "powers", None) or {}
-    power = powers.get("Avg")
+    frames = max(1, math.ceil(MIN_POWER_SAMPLES * POWER_METER_PERIOD_S * 1.2 / max(lat, 1e-6)))
+    on_chip.model.forward(on_chip.encode(obs1.expand(frames, *obs1.shape[1:]).numpy()))
+    power = power_reading(on_chip.model.metrics, getattr(on_chip.model, "power_events", None))
     return report_row(f"Akida {dev.version} (board)", lat, text, None,
-                      "measured on the board" + ("" if power else "; no power reading"), power)
+                      "measured on the board; " + power_note(power), power["power_mw"])
 
+
+def power_note(power: dict) -> str:
+    """How many meter samples a board's power figure rests on, in words."""
+    n = power["samples"]
+    if power["power_mw"] is None:
+        return f"no power reading ({n} samples in {power['duration_s'] or 0:.2f} s)"
+    few = "" if n >= MIN_POWER_SAMPLES else f"; fewer than {MIN_POWER_SAMPLES}: a rough figure"
+    return (f"power: mean of {n} meter samples over {power['duration_s']:.2f} s "
+            f"({power['frames']} frames, ~{POWER_METER_PERIOD_S * 1e3:.0f} ms apart){few}")
