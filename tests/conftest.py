@@ -23,5 +23,12 @@ def rivc():
 
 @pytest.fixture(autouse=True, scope="session")
 def _rivc_cache(tmp_path_factory):
-    """The tests' compiled update steps go to a folder of this session, not the user's."""
-    os.environ.setdefault("RIVC_CACHE_DIR", str(tmp_path_factory.mktemp("rivc-cache")))
+    """The tests' compiled update steps go to a folder of this session, not the user's; the
+    workers of one ``pytest -n N`` session share it (a step compiled by one is loaded by the
+    others, as two runs on one machine share theirs)."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's folder, above each worker's own
+    cache = root / "rivc-cache"
+    cache.mkdir(exist_ok=True)
+    os.environ.setdefault("RIVC_CACHE_DIR", str(cache))
