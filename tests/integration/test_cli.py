@@ -182,12 +182,14 @@ def test_a_second_run_loads_the_compiled_update_step(rivc, tmp_path, monkeypatch
     args = ("train", "--preset", "tiny", "--iterations", "1", "--compile", "on", "--seed", "4")
     first = rivc(*args, "--out", tmp_path / "a", timeout=900)
     assert "compiling the update step, once" in first.stdout, first.stdout
+    assert "steps/s, while the update step compiled)" in first.stdout, first.stdout
     steps = sorted((cache / "compile").rglob("update-step-*.bin"))
     assert len(steps) == 1
     before = {p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()}
     second = rivc(*args, "--out", tmp_path / "b", timeout=900)
     assert "update step: compiled before, loading it from" in second.stdout, second.stdout
     assert "compiling the update step" not in second.stdout
+    assert "while the update step compiled" not in second.stdout
     after = {p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()}
     assert sorted(after) == sorted(before) and after[steps[0]] == before[steps[0]]
     a, b = (load_file(str(latest_checkpoint(tmp_path / r) / "theta_f.safetensors"))

@@ -356,12 +356,20 @@ class GradientLearner:
         dtype = torch.from_numpy(np.zeros(0, self.spaces.obs_dtype)).dtype
         args = step.example(cfg.batch_size, tuple(self.spaces.obs_shape),
                             torch.uint8 if dtype == torch.uint8 else torch.float32)
-        if step.compiled.cached(args, threads):
+        cached = step.compiled.cached(args, threads)
+        if cached:
             progress(f"update step: compiled before, loading it from {cache_dir()}")
         else:
             progress("compiling the update step, once, ~30 s, beside the first iterations; "
                      f"cached in {cache_dir()}")
-        step.start(args, threads)
+        thread = step.start(args, threads)
+        self._compiling = None if cached else thread  # a load takes a second or two
+
+    def compiling(self) -> bool:
+        """Whether the update step is being compiled (or loaded) in the background now: the
+        iterations meanwhile run eagerly, on a core the compiler shares."""
+        thread = getattr(self, "_compiling", None)
+        return thread is not None and thread.is_alive()
 
     def convert(self) -> SNN:
         """θs = convert(Q(θf)), or the normalized fp32 net on D's states (DRL2SNN, FPNN-CVI);

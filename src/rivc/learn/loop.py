@@ -34,8 +34,10 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
     learner.buffer.add(rollout.transitions)
     agreement = learner.agreement(rollout.transitions.obs)
     t3 = time.perf_counter()
+    compiling = _compiling(learner)
     update = learner.update(iteration)
     t4 = time.perf_counter()
+    compiling = compiling or _compiling(learner)
     returns = np.asarray(rollout.episode_returns, dtype=np.float64)
     field = field_metrics(learner, rollout.transitions.obs, iteration)
     return collector.iteration_stats() | field | {
@@ -56,7 +58,15 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
         "agreement_s": t3 - t2,
         "update_s": t4 - t3,
         "grad_steps_per_s": update.steps / max(t4 - t3, 1e-9),
+        "compiling": compiling,
     }
+
+
+def _compiling(learner: Learner) -> bool:
+    """Whether the learner's update step compiles beside this iteration (its steps/s is then
+    not the compiled step's)."""
+    is_compiling = getattr(learner, "compiling", None)
+    return bool(is_compiling and is_compiling())
 
 
 def field_metrics(learner: Learner, states: np.ndarray, iteration: int) -> dict:
@@ -82,7 +92,8 @@ def format_row(row: dict, total: int) -> str:
         f"reward {row['reward_mean']:6.1f} ± {row['reward_std']:5.1f}  "
         f"agree {agree}  loss {loss}  "
         f"collect {row['collect_s']:5.2f}s  convert {row['convert_s']:5.3f}s  "
-        f"update {row['update_s']:5.2f}s ({row['grad_steps_per_s']:.0f} steps/s)"
+        f"update {row['update_s']:5.2f}s ({row['grad_steps_per_s']:.0f} steps/s"
+        + (", while the update step compiled)" if row.get("compiling") else ")")
         + _field_text(row)
     )
 
