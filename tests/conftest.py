@@ -32,3 +32,12 @@ def _rivc_cache(tmp_path_factory):
     cache = root / "rivc-cache"
     cache.mkdir(exist_ok=True)
     os.environ.setdefault("RIVC_CACHE_DIR", str(cache))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``pytest -n N`` the slow tier (learning runs of minutes) goes first, so that
+    the workers' other tests fill the time beside it instead of waiting for it at the end;
+    alone, the tiers keep their order (unit, integration, slow: the fast ones report first)."""
+    if not getattr(config.option, "numprocesses", None):
+        return
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: in order
