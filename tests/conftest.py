@@ -32,6 +32,14 @@ def _rivc_cache(tmp_path_factory):
     cache = root / "rivc-cache"
     cache.mkdir(exist_ok=True)
     os.environ.setdefault("RIVC_CACHE_DIR", str(cache))
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # N workers on N cores: one torch thread each, here and in the rivc processes the
+        # tests start (a second OpenMP thread per worker would spin on a core another
+        # worker needs)
+        import torch
+
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):
