@@ -7,8 +7,10 @@ Adam) on the same random replay, from the same θf:
   the learner's thread, autograd, no denormal flush) — the baseline;
 - ``eager``: ``fit_targets(compile="off")``: autograd, the noise of :mod:`rivc.learn.draws`
   computed by ATen, denormals flushed;
+- ``compiled, tanh/Adam on 1 thread``: the compiled step with its two elementwise ATen calls
+  on the step's one thread (``RIVC_ELEMENTWISE_THREADS=1``);
 - ``compiled``: ``fit_targets(compile="on")``: the step of :mod:`rivc.learn.fused`, its noise
-  drawn inside the graph.
+  drawn inside the graph, tanh θf and Adam on two threads where there are two cores.
 
 Contenders are interleaved over ``--rounds`` rounds (this machine's speed swings between
 rounds); the medians, the ranges and the ratios against the baseline are printed, and the
@@ -23,6 +25,7 @@ timed rounds (its time is printed: a load from rivc's cache when compiled before
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -30,6 +33,7 @@ import numpy as np
 import torch
 
 from rivc.learn.cvi import td_loss
+from rivc.learn.fused import ELEMENTWISE_ENV, elementwise_threads
 from rivc.learn.learners import fit_targets, n_minibatches
 from rivc.learn.nets import cnn, mlp
 from rivc.runtime.inputs import InputEncoding
@@ -64,7 +68,22 @@ def v02_loop(qnet, opt, obs, actions, y, *, epochs, batch_size, seed, compile=No
     return float(total) / max(steps, 1), steps
 
 
+def compiled_one_thread(*args, **kw):
+    """``fit_targets(compile="on")`` with tanh θf and Adam on one thread, as before
+    :func:`rivc.learn.fused.elementwise_threads` (``RIVC_ELEMENTWISE_THREADS=1``)."""
+    was = os.environ.get(ELEMENTWISE_ENV)
+    os.environ[ELEMENTWISE_ENV] = "1"
+    try:
+        return fit_targets(*args, **kw)
+    finally:
+        if was is None:
+            del os.environ[ELEMENTWISE_ENV]
+        else:
+            os.environ[ELEMENTWISE_ENV] = was
+
+
 CONTENDERS = {"v0.2 loop": (v02_loop, None), "eager": (fit_targets, "off"),
+              "compiled, tanh/Adam on 1 thread": (compiled_one_thread, "on"),
               "compiled": (fit_targets, "on")}
 
 
@@ -115,7 +134,11 @@ def bench(key, args, device):
     for name, rs in rates.items():
         med = statistics.median(rs)
         print(f"| {name} | {med:.0f} | {min(rs):.0f}–{max(rs):.0f} | {med / base:.2f}× |")
-    same = all(torch.equal(a, b) for a, b in zip(final["eager"], final["compiled"]))
+    one = statistics.median(rates["compiled, tanh/Adam on 1 thread"])
+    print(f"compiled with tanh/Adam on {elementwise_threads()} thread(s) (this machine's "
+          f"default) / on 1: {statistics.median(rates['compiled']) / one:.2f}×")
+    same = all(torch.equal(a, b) for name in CONTENDERS if name != "v0.2 loop"
+               for a, b in zip(final["eager"], final[name]))
     print(f"θf(compiled) == θf(eager) bit for bit after the epoch: {same}")
     if not same:
         raise SystemExit("the compiled step's θf differs from the eager step's")

@@ -32,20 +32,5 @@ def _rivc_cache(tmp_path_factory):
     cache = root / "rivc-cache"
     cache.mkdir(exist_ok=True)
     os.environ.setdefault("RIVC_CACHE_DIR", str(cache))
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        # N workers on N cores: one torch thread each, here and in the rivc processes the
-        # tests start (a second OpenMP thread per worker would spin on a core another
-        # worker needs)
-        import torch
-
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
-        torch.set_num_threads(1)
 
 
-def pytest_collection_modifyitems(config, items):
-    """Under ``pytest -n N`` the slow tier (learning runs of minutes) goes first, so that
-    the workers' other tests fill the time beside it instead of waiting for it at the end;
-    alone, the tiers keep their order (unit, integration, slow: the fast ones report first)."""
-    if not getattr(config.option, "numprocesses", None):
-        return
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: in order

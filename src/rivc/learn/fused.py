@@ -453,6 +453,44 @@ class DirectAdam:
                            self.steps, **self.kw)
 
 
+ELEMENTWISE_ENV = "RIVC_ELEMENTWISE_THREADS"
+"""Environment variable read by :func:`elementwise_threads` (``auto`` when unset)."""
+
+
+def elementwise_threads(setting: str | None = None) -> int:
+    """Torch threads for the two elementwise ATen calls of a compiled step that runs on one
+    thread — ``tanh θf`` before the graph and Adam's fused kernel after it — under
+    ``setting`` (default :data:`ELEMENTWISE_ENV`, else ``auto``): ``auto`` is 2 where this
+    process may use two cores or more, else 1; a whole number is that many.
+
+    Elementwise results do not depend on how the elements are split among threads, so θf is
+    the same bit for bit; the graph (its matrix products) keeps its one thread. Why: on an
+    AVX2 CPU ATen's float32 ``tanh`` costs about 20× a multiplication, a fifth of the CartPole
+    MLP's compiled step (docs/performance.md), while the update leaves the second core idle."""
+    setting = setting or os.environ.get(ELEMENTWISE_ENV) or "auto"
+    if setting == "auto":
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        return 2 if cores >= 2 else 1
+    if not setting.isdigit() or not 1 <= int(setting) <= 1024:
+        raise ValueError(f"{ELEMENTWISE_ENV} must be auto or a whole number in [1, 1024], "
+                         f"got {setting!r}")
+    return int(setting)
+
+
+@contextlib.contextmanager
+def _spread(n: int) -> Iterator[None]:
+    """``n`` torch threads for the block when the step runs on one (else unchanged)."""
+    if n <= 1 or torch.get_num_threads() != 1:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(1)
+
+
 class CompiledUpdate:
     """One update step of ``qnet`` with ``opt``: the compiled forward and backward, then Adam
     (:class:`DirectAdam` where it applies, else ``opt.step()``).
@@ -473,6 +511,8 @@ class CompiledUpdate:
         self.fn: Callable | None = None  # the artifact, once found
         self.adam: DirectAdam | None = None
         self.failed = False
+        on_cpu = self.params[0].device.type == "cpu"
+        self.spread = elementwise_threads() if on_cpu else 1
 
     def example(self, batch_size: int, obs_shape: tuple, obs_dtype: torch.dtype
                 ) -> list[Tensor]:
@@ -497,8 +537,9 @@ class CompiledUpdate:
         if self.failed:
             return None
         with torch.no_grad():
-            ts = [torch.tanh(w) for w, (_, n, *_r) in zip(self.params, self.plan)
-                  if n is not None]
+            with _spread(self.spread):
+                ts = [torch.tanh(w) for w, (_, n, *_r) in zip(self.params, self.plan)
+                      if n is not None]
             args = [*self.params, *ts, key, obs, actions, y]
             try:
                 # the signature is checked until the artifact is found: an instance serves
@@ -511,7 +552,8 @@ class CompiledUpdate:
                 return None
         if out is None:
             return None
-        self._adam(list(out[1:1 + len(self.params)]))
+        with _spread(self.spread):
+            self._adam(list(out[1:1 + len(self.params)]))
         return out[0]
 
     def _adam(self, grads: list[Tensor]) -> None:
