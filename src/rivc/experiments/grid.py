@@ -87,9 +87,11 @@ def run_one(spec: RunSpec, out: str, threads: int = 1) -> dict:
     """Train or resume one run (in a worker process); returns its name and wall time."""
     import torch
 
+    from rivc.learn.fused import ELEMENTWISE_ENV
     from rivc.learn.run import CONFIG, read_metrics, resume, train
 
     torch.set_num_threads(threads)
+    os.environ[ELEMENTWISE_ENV] = str(threads)  # the update's tanh and Adam too: N workers
     run_dir = Path(out) / spec.name
     t0 = time.perf_counter()
     if (run_dir / CONFIG).exists():  # an interrupted run: on to the grid's iterations

@@ -88,7 +88,8 @@ class TrainConfig(TaskConfig):
                    hi=2**63 - 1)
     device: str = _f("cpu", "torch device of the learner (cpu, cuda, cuda:N, mps)")
     threads: int | None = _f(None, "torch CPU threads of the learner; default torch's choice "
-                             "(and 1 for the update of a net without convolutions)",
+                             "(and 1 for the update of a net without convolutions, its "
+                             "elementwise tanh and Adam on 2 where there are 2 cores)",
                              lo=1, hi=1024)
     compile: str = _f("auto", f"compile the update step and the in-process SNN simulation "
                               f"with inductor, one of {COMPILE_CHOICES}: auto = the update step "

@@ -225,9 +225,12 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
     """
     n, device = len(y), obs.device
     per_epoch = n_minibatches(n, batch_size)
+    asked = threads
     threads = update_threads(qnet, threads, device)
     step = compiled_update(qnet, opt, compile, steps=epochs * per_epoch,
                            batch_size=batch_size, obs=obs, threads=threads)
+    if step is not None and asked is not None:  # the user's thread count holds throughout
+        step.spread = 1
     draws = UpdateDraws(n=n, epochs=epochs, steps_per_epoch=per_epoch, seed=seed,
                         device=device)
     layout, ds = noise_layout(qnet), []
