@@ -152,7 +152,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from rivc.learn.config import resolve
-    from rivc.learn.run import default_run_dir, load_config, prepare_run_dir, resume, train
+    from rivc.learn.run import (
+        check_extras,
+        default_run_dir,
+        load_config,
+        prepare_run_dir,
+        resume,
+        train,
+    )
     from rivc.learn.server import NetworkCollector, ServeOptions
     from rivc.runtime.collector import task_spaces
 
@@ -164,6 +171,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         run_dir = None
     else:
         cfg = resolve(cfg)
+        check_extras(cfg)
         run_dir = prepare_run_dir(args.out or default_run_dir(cfg))  # checked before binding
     collector = NetworkCollector(env_id=cfg.env, horizon=cfg.horizon,
                                  spaces=task_spaces(cfg.task), options=options, log=progress)

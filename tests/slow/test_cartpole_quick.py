@@ -11,9 +11,11 @@ pytestmark = pytest.mark.slow
 
 
 FIRST_LOOK = 16
-"""Iterations trained before the first look: every tuning seed reached 100 by iteration 11–21
-(docs/performance.md), seed 0 by 12; the run goes on to the preset's I only when it has not
-reached 90 by then, so that the claim stays "within the preset's iterations"."""
+"""Iterations trained before the first look: every seed of docs/performance.md's before/after
+table reached 100 by iteration 11–21, seed 0 by 12; the run goes on to the preset's I only
+when it has not reached 90 by then, so that the claim stays "within the preset's iterations".
+The price: a collapse after success (docs/presets.md, step 4) past iteration 16 goes unseen
+here; the 5-seed runs of docs/performance.md are where that is measured."""
 
 
 def test_cartpole_quick_reaches_90(tmp_path):

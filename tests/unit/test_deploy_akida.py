@@ -172,3 +172,34 @@ def test_the_board_power_figure_says_how_many_samples_back_it():
     assert none["power_mw"] is None and none["samples"] == 0
     assert power_note(none).startswith("no power reading (0 samples")
     assert power_reading(_Metrics(), events)["samples"] == 0
+
+
+def test_the_power_window_grows_until_the_meter_has_its_samples():
+    """A board that runs a batch at 0.1 ms a frame while a single call took 1 ms: the first
+    batch (1 680 frames) lasts 0.168 s, two events, one sample; the second is scaled by its
+    own duration to ≥ 1.68 s and holds ≥ 10. (No board here: its clock and meter are written
+    out.)"""
+    from types import SimpleNamespace as Event
+
+    from rivc.learn.akida_tools import MIN_POWER_SAMPLES, _power_window
+
+    class Board:
+        def __init__(self):
+            self.batches, self.metrics, self.power_events = [], _Metrics(), []
+
+        def forward(self, x):
+            n = len(x)
+            self.batches.append(n)
+            start = 10_000.0 * len(self.batches)
+            end = start + 0.1 * n  # ms
+            self.metrics = _Metrics(inference_start=start, inference_end=end,
+                                    inference_frames=n)
+            self.power_events = [Event(ts=start + 140 * i, power=50.0)
+                                 for i in range(int((end - start) // 140) + 1)]
+
+    board = Board()
+    policy = type("P", (), {"model": board, "encode": staticmethod(lambda x: x)})()
+    got = _power_window(policy, torch.zeros(1, 4), per_frame_s=1e-3)
+    assert board.batches[0] in (1680, 1681) and len(board.batches) == 2  # ceil of 1680.0…
+    assert got["samples"] >= MIN_POWER_SAMPLES and got["power_mw"] == 50.0
+    assert got["duration_s"] >= MIN_POWER_SAMPLES * 0.14

@@ -228,6 +228,7 @@ def test_the_cache_folder_is_keyed_by_torch_and_the_cpu(monkeypatch, tmp_path):
 def test_elementwise_threads_setting(monkeypatch):
     from rivc.learn.fused import ELEMENTWISE_ENV, elementwise_threads
 
+    monkeypatch.delenv(ELEMENTWISE_ENV, raising=False)
     assert elementwise_threads("3") == 3 and elementwise_threads("1") == 1
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0})
     assert elementwise_threads("auto") == 1
@@ -239,10 +240,10 @@ def test_elementwise_threads_setting(monkeypatch):
 
 
 @pytest.mark.filterwarnings("error:torch.compile of:RuntimeWarning")
-def test_tanh_and_adam_on_two_threads_keep_theta_bit_for_bit(monkeypatch):
+def test_tanh_on_two_threads_keeps_theta_bit_for_bit(monkeypatch):
     """The CartPole MLP (FC2: 65 536 weights, two of ATen's 32 768-element grains, so two
-    threads do split its tanh and Adam): compiled with the elementwise calls on two threads,
-    on one, and eager give the same θf and Adam moments."""
+    threads do split its tanh): compiled with tanh θf on two threads, on one, and eager give
+    the same θf and Adam moments."""
     make = lambda: mlp(4, (256, 256), 2, bits=4)  # noqa: E731
     obs, actions, y = _data((4,), 320, 2)
     ref, loss_ref, _, opt_ref = _fit(make, obs, actions, y, "off")
@@ -251,4 +252,5 @@ def test_tanh_and_adam_on_two_threads_keep_theta_bit_for_bit(monkeypatch):
         got, loss, _, opt = _fit(make, obs, actions, y, "on")
         assert all(torch.equal(a, b) for a, b in zip(ref, got)) and loss == loss_ref, threads
         for p_ref, p in zip(opt_ref.param_groups[0]["params"], opt.param_groups[0]["params"]):
-            assert torch.equal(opt_ref.state[p_ref]["exp_avg_sq"], opt.state[p]["exp_avg_sq"])
+            for key in ("exp_avg", "exp_avg_sq"):
+                assert torch.equal(opt_ref.state[p_ref][key], opt.state[p][key])

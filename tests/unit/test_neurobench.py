@@ -233,29 +233,61 @@ def test_without_the_extra_the_report_says_what_to_install(monkeypatch):
 
 def test_a_runs_metrics_carry_neurobench_every_n_iterations(tmp_path):
     """``rivc train --neurobench 2``: rows 0 and 2 (every 2nd, and the last) carry NeuroBench's
-    metrics of that iteration's θs on the states it collected; row 1 none. The last row's
-    activation sparsity is 1 − Σ spikes / (T · hidden neurons) of the saved policy on those
-    states, and its Effective_ACs rivc's count over the non-zero synapses."""
-    import numpy as np
-
+    metrics; row 1 none."""
     from rivc.learn.config import preset
-    from rivc.learn.run import latest_checkpoint, read_metrics, train
-    from rivc.runtime.formats import load_policy_file
+    from rivc.learn.run import read_metrics, train
 
-    cfg = preset("tiny", iterations=3, neurobench=2)
-    run = train(cfg, tmp_path / "run", progress=lambda s: None)
-    rows = read_metrics(run)
+    rows = read_metrics(train(preset("tiny", iterations=3, neurobench=2), tmp_path / "run",
+                              progress=lambda s: None))
     keys = set(nbm.ITERATION_KEYS.values())
     assert [keys <= set(r) for r in rows] == [True, False, True]
-    buf = np.load(latest_checkpoint(run) / "buffer.npz", allow_pickle=False)
-    obs = torch.as_tensor(buf["obs"][buf["policy_version"] == 2])
-    assert len(obs) <= nbm.ITERATION_STATES
-    snn = load_policy_file(run / "snn_policy.safetensors")
-    own = nbm.rivc_counts(snn, obs)
-    last = rows[-1]
-    assert last["nb_activation_sparsity"] == pytest.approx(own["activation_sparsity"], abs=1e-12)
-    assert last["nb_effective_acs"] == pytest.approx(own["nonzero_synaptic_ops"], rel=1e-9)
-    assert last["nb_connection_sparsity"] == pytest.approx(own["connection_sparsity"], abs=1e-4)
+    assert all(r["nb_activation_sparsity"] is not None for r in (rows[0], rows[2]))
+
+
+def test_the_iterations_metrics_are_of_the_policy_that_collected_its_states():
+    """The row's sparsity is 1 − Σ spikes / (T · hidden neurons) of the policy that collected
+    the iteration's states (before the update), on those states; its Effective_ACs rivc's
+    count over the non-zero synapses."""
+    from rivc.learn.config import preset, resolve
+    from rivc.learn.learners import make_learner
+    from rivc.learn.loop import run_iteration
+    from rivc.learn.run import _collector_for
+
+    cfg = resolve(preset("tiny", neurobench=1))
+    collector = _collector_for(cfg)
+    try:
+        learner = make_learner(cfg, spaces=collector.spaces())
+        learner.policy(0)
+        collecting = learner.snn()
+        row = run_iteration(learner, collector, 0)
+    finally:
+        collector.close()
+    data = learner.buffer.tensors()
+    obs = data["obs"][data["policy_version"] == 0]
+    assert 0 < len(obs) <= nbm.ITERATION_STATES
+    own = nbm.rivc_counts(collecting, obs)
+    assert row["nb_activation_sparsity"] == pytest.approx(own["activation_sparsity"], abs=1e-12)
+    assert row["nb_effective_acs"] == pytest.approx(own["nonzero_synaptic_ops"], rel=1e-9)
+    assert row["nb_connection_sparsity"] == pytest.approx(own["connection_sparsity"], abs=1e-4)
+    assert learner.snn() is not collecting  # the update changed θs after the measurement
+
+
+def test_a_failed_measurement_is_the_rows_not_the_runs(monkeypatch):
+    from rivc.learn.loop import field_metrics
+
+    class Learner:
+        cfg = type("Cfg", (), {"neurobench": 1, "iterations": 3})()
+
+        def snn(self):
+            return _cartpole_snn()
+
+    def fails(*a, **k):
+        raise RuntimeError("the NeuroBench view's spikes differ")
+
+    monkeypatch.setattr(nbm, "neurobench_metrics", fails)
+    row = field_metrics(Learner(), _obs("mlp", n=4), 1)
+    assert row["nb_error"] == "RuntimeError: the NeuroBench view's spikes differ"
+    assert row["nb_activation_sparsity"] is None and row["neurobench_s"] >= 0
 
 
 def test_neurobench_in_a_run_needs_the_extra_before_anything_is_written(tmp_path, monkeypatch):

@@ -13,6 +13,7 @@ Each run is single-threaded (``torch.set_num_threads(1)``) so that N workers use
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable
@@ -91,16 +92,31 @@ def run_one(spec: RunSpec, out: str, threads: int = 1) -> dict:
     from rivc.learn.run import CONFIG, read_metrics, resume, train
 
     torch.set_num_threads(threads)
-    os.environ[ELEMENTWISE_ENV] = str(threads)  # the update's tanh and Adam too: N workers
-    run_dir = Path(out) / spec.name
-    t0 = time.perf_counter()
-    if (run_dir / CONFIG).exists():  # an interrupted run: on to the grid's iterations
-        resume(run_dir, iterations=spec.config().iterations, progress=lambda s: None)
-    else:
-        train(spec.config(), run_dir, progress=lambda s: None)
-    rows = read_metrics(run_dir)
+    with _environ(ELEMENTWISE_ENV, str(threads)):  # the update's tanh too: N workers, N cores
+        run_dir = Path(out) / spec.name
+        t0 = time.perf_counter()
+        if (run_dir / CONFIG).exists():  # an interrupted run: on to the grid's iterations
+            resume(run_dir, iterations=spec.config().iterations, progress=lambda s: None)
+        else:
+            train(spec.config(), run_dir, progress=lambda s: None)
+        rows = read_metrics(run_dir)
     return {"name": spec.name, "seconds": time.perf_counter() - t0,
             "final": rows[-1]["reward_mean"] if rows else None}
+
+
+@contextlib.contextmanager
+def _environ(name: str, value: str):
+    """``os.environ[name] = value`` for the block (a one-worker grid runs in the caller's
+    process, which keeps its own setting afterwards)."""
+    was = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if was is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = was
 
 
 class _Progress:

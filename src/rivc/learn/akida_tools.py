@@ -103,8 +103,8 @@ POWER_METER_PERIOD_S = 0.14
 """The AKD1000 board's power meter updates about every 140 ms: a power figure from a short
 inference rests on a sample or two."""
 MIN_POWER_SAMPLES = 10
-"""Power samples a board's figure should rest on; the board row runs one batched inference
-long enough for this many (about 1.4 s), and says when it got fewer."""
+"""Power samples a board's figure should rest on; the board row runs a batched inference long
+enough for this many (with a margin: about 1.7 s), and says when it got fewer."""
 
 
 def power_reading(metrics, events) -> dict:
@@ -142,11 +142,33 @@ def _board_row(policy: AkidaPolicy, obs1: Tensor, repeats: int, text: str) -> di
     except Exception:  # boards without a power meter (no soc) raise here
         pass
     lat = median_latency(on_chip, obs1, repeats)
-    frames = max(1, math.ceil(MIN_POWER_SAMPLES * POWER_METER_PERIOD_S * 1.2 / max(lat, 1e-6)))
-    on_chip.model.forward(on_chip.encode(obs1.expand(frames, *obs1.shape[1:]).numpy()))
-    power = power_reading(on_chip.model.metrics, getattr(on_chip.model, "power_events", None))
+    power = _power_window(on_chip, obs1, per_frame_s=lat)
     return report_row(f"Akida {dev.version} (board)", lat, text, None,
                       "measured on the board; " + power_note(power), power["power_mw"])
+
+
+MAX_POWER_FRAMES = 1 << 20
+"""The most frames one batched inference for the power meter runs."""
+
+
+def _power_window(policy: AkidaPolicy, obs1: Tensor, *, per_frame_s: float,
+                  tries: int = 3) -> dict:
+    """One batched inference of ``obs1`` long enough for :data:`MIN_POWER_SAMPLES` meter
+    periods, from a guess of the seconds per frame (a single call's latency, which a batch
+    beats); when the batch's own duration was too short, the next try scales the frames by
+    it, up to ``tries`` batches."""
+    want_s = MIN_POWER_SAMPLES * POWER_METER_PERIOD_S * 1.2
+    frames = max(1, math.ceil(want_s / max(per_frame_s, 1e-7)))
+    power: dict = {}
+    for _ in range(tries):
+        frames = min(frames, MAX_POWER_FRAMES)
+        policy.model.forward(policy.encode(obs1.expand(frames, *obs1.shape[1:]).numpy()))
+        power = power_reading(policy.model.metrics, getattr(policy.model, "power_events", None))
+        took = power["duration_s"]
+        if power["samples"] >= MIN_POWER_SAMPLES or frames == MAX_POWER_FRAMES or not took:
+            break
+        frames = math.ceil(frames * want_s / took)
+    return power
 
 
 def power_note(power: dict) -> str:

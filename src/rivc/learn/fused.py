@@ -458,15 +458,18 @@ ELEMENTWISE_ENV = "RIVC_ELEMENTWISE_THREADS"
 
 
 def elementwise_threads(setting: str | None = None) -> int:
-    """Torch threads for the two elementwise ATen calls of a compiled step that runs on one
-    thread — ``tanh θf`` before the graph and Adam's fused kernel after it — under
-    ``setting`` (default :data:`ELEMENTWISE_ENV`, else ``auto``): ``auto`` is 2 where this
-    process may use two cores or more, else 1; a whole number is that many.
+    """Torch threads for ``tanh θf``, the elementwise ATen call before the graph of a compiled
+    step that runs on one thread, under ``setting`` (default :data:`ELEMENTWISE_ENV`, else
+    ``auto``): ``auto`` is 2 where this process may use two cores or more, else 1; a whole
+    number is that many.
 
-    Elementwise results do not depend on how the elements are split among threads, so θf is
-    the same bit for bit; the graph (its matrix products) keeps its one thread. Why: on an
-    AVX2 CPU ATen's float32 ``tanh`` costs about 20× a multiplication, a fifth of the CartPole
-    MLP's compiled step (docs/performance.md), while the update leaves the second core idle."""
+    An elementwise result does not depend on how the elements are split among threads, so θf
+    is the same bit for bit; the graph (its matrix products) keeps its one thread. Only the
+    calling thread flushes denormals (:func:`flush_denormals`), so the split is only for
+    ``tanh``, whose inputs are weights written by Adam on the flushed thread (never denormal);
+    Adam, whose moments do reach the denormal range, stays on one thread. Why: on an AVX2 CPU
+    ATen's float32 ``tanh`` costs about 20× a multiplication, a fifth of the CartPole MLP's
+    compiled step (docs/performance.md), while the update leaves the second core idle."""
     setting = setting or os.environ.get(ELEMENTWISE_ENV) or "auto"
     if setting == "auto":
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
@@ -552,8 +555,9 @@ class CompiledUpdate:
                 return None
         if out is None:
             return None
-        with _spread(self.spread):
-            self._adam(list(out[1:1 + len(self.params)]))
+        # Adam stays on this thread: the only one whose denormals are flushed
+        # (flush_denormals), so that no weight tanh reads is ever a denormal
+        self._adam(list(out[1:1 + len(self.params)]))
         return out[0]
 
     def _adam(self, grads: list[Tensor]) -> None:

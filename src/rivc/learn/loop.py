@@ -34,12 +34,14 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
     learner.buffer.add(rollout.transitions)
     agreement = learner.agreement(rollout.transitions.obs)
     t3 = time.perf_counter()
+    # NeuroBench's metrics of the policy that collected these states, before the update
+    field = field_metrics(learner, rollout.transitions.obs, iteration)
     compiling = _compiling(learner)
+    t_update = time.perf_counter()
     update = learner.update(iteration)
     t4 = time.perf_counter()
     compiling = compiling or _compiling(learner)
     returns = np.asarray(rollout.episode_returns, dtype=np.float64)
-    field = field_metrics(learner, rollout.transitions.obs, iteration)
     return collector.iteration_stats() | field | {
         "iteration": iteration,
         "policy_version": artifact.version,
@@ -56,8 +58,8 @@ def run_iteration(learner: Learner, collector: Collector, iteration: int) -> dic
         "convert_s": t1 - t0,
         "collect_s": t2 - t1,
         "agreement_s": t3 - t2,
-        "update_s": t4 - t3,
-        "grad_steps_per_s": update.steps / max(t4 - t3, 1e-9),
+        "update_s": t4 - t_update,
+        "grad_steps_per_s": update.steps / max(t4 - t_update, 1e-9),
         "compiling": compiling,
     }
 
@@ -77,10 +79,14 @@ def field_metrics(learner: Learner, states: np.ndarray, iteration: int) -> dict:
     every = getattr(cfg, "neurobench", 0)
     if not every or (iteration % every and iteration != cfg.iterations - 1):
         return {}
-    from rivc.learn.neurobench import iteration_metrics
+    from rivc.learn.neurobench import ITERATION_KEYS, iteration_metrics
 
     t0 = time.perf_counter()
-    row = iteration_metrics(learner.snn(), states)
+    try:
+        row = iteration_metrics(learner.snn(), states)
+    except Exception as err:  # a failed measurement is the row's, not the run's end
+        row = dict.fromkeys(ITERATION_KEYS.values()) | {
+            "nb_error": f"{type(err).__name__}: {err}"[:500]}
     return row | {"neurobench_s": time.perf_counter() - t0}
 
 
@@ -100,6 +106,8 @@ def format_row(row: dict, total: int) -> str:
 
 def _field_text(row: dict) -> str:
     """The NeuroBench columns of a row that has them (``--neurobench``), else nothing."""
+    if row.get("nb_error"):
+        return f"  neurobench failed: {row['nb_error']}"
     if row.get("nb_activation_sparsity") is None:
         return ""
     return (f"  neurobench: sparsity {row['nb_activation_sparsity']:.3f}, "

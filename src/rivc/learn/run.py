@@ -53,7 +53,9 @@ TB_SCALARS = {"reward/mean": "reward_mean", "reward/std": "reward_std",
               "neurobench/activation_sparsity": "nb_activation_sparsity",
               "neurobench/effective_acs": "nb_effective_acs",
               "neurobench/effective_macs": "nb_effective_macs",
-              "neurobench/membrane_updates": "nb_membrane_updates"}
+              "neurobench/membrane_updates": "nb_membrane_updates",
+              "neurobench/footprint": "nb_footprint",
+              "neurobench/connection_sparsity": "nb_connection_sparsity"}
 """TensorBoard tag → metrics key; tags are grouped so that a grid of runs compares in one view
 (``tensorboard --logdir GRID``)."""
 
@@ -296,16 +298,22 @@ def train(cfg: TrainConfig, run_dir: Path, *, progress: ProgressFn = print,
     collector = collector or _collector_for(cfg)  # a bad env or env option fails here,
     try:                                             # before anything is written
         check_buildable(cfg, collector.spaces())
-        if cfg.neurobench:  # a missing extra stops here, before the run directory exists
-            from rivc.learn.neurobench import check_available
-
-            check_available()
+        check_extras(cfg)  # before the run directory exists
         run_dir = prepare_run_dir(run_dir)
     except BaseException:
         collector.close()
         raise
     atomic_write_json(run_dir / CONFIG, cfg.to_dict())
     return _loop(cfg, run_dir, start=0, progress=progress, collector=collector)
+
+
+def check_extras(cfg: TrainConfig) -> None:
+    """Raise :class:`rivc.extras.MissingExtra` when the run needs an extra that is not
+    installed (``--neurobench``: the neurobench extra), before anything is collected."""
+    if cfg.neurobench:
+        from rivc.learn.neurobench import check_available
+
+        check_available()
 
 
 def load_config(run_dir: Path) -> TrainConfig:
@@ -345,6 +353,7 @@ def resume(run_dir: Path, *, iterations: int | None = None, progress: ProgressFn
 
 def _loop(cfg: TrainConfig, run_dir: Path, *, start: int | None, progress: ProgressFn,
           collector) -> Path:
+    check_extras(cfg)  # a resumed run too, before it collects
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     collector = collector or _collector_for(cfg)
