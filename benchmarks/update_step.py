@@ -7,10 +7,10 @@ Adam) on the same random replay, from the same θf:
   the learner's thread, autograd, no denormal flush) — the baseline;
 - ``eager``: ``fit_targets(compile="off")``: autograd, the noise of :mod:`rivc.learn.draws`
   computed by ATen, denormals flushed;
-- ``compiled, tanh/Adam on 1 thread``: the compiled step with its two elementwise ATen calls
+- ``compiled, tanh on 1 thread``: the compiled step with its tanh θf
   on the step's one thread (``RIVC_ELEMENTWISE_THREADS=1``);
 - ``compiled``: ``fit_targets(compile="on")``: the step of :mod:`rivc.learn.fused`, its noise
-  drawn inside the graph, tanh θf and Adam on two threads where there are two cores.
+  drawn inside the graph, tanh θf on two threads where there are two cores.
 
 Contenders are interleaved over ``--rounds`` rounds (this machine's speed swings between
 rounds); the medians, the ranges and the ratios against the baseline are printed, and the
@@ -69,7 +69,7 @@ def v02_loop(qnet, opt, obs, actions, y, *, epochs, batch_size, seed, compile=No
 
 
 def compiled_one_thread(*args, **kw):
-    """``fit_targets(compile="on")`` with tanh θf and Adam on one thread, as before
+    """``fit_targets(compile="on")`` with tanh θf on one thread, as before
     :func:`rivc.learn.fused.elementwise_threads` (``RIVC_ELEMENTWISE_THREADS=1``)."""
     was = os.environ.get(ELEMENTWISE_ENV)
     os.environ[ELEMENTWISE_ENV] = "1"
@@ -83,7 +83,7 @@ def compiled_one_thread(*args, **kw):
 
 
 CONTENDERS = {"v0.2 loop": (v02_loop, None), "eager": (fit_targets, "off"),
-              "compiled, tanh/Adam on 1 thread": (compiled_one_thread, "on"),
+              "compiled, tanh on 1 thread": (compiled_one_thread, "on"),
               "compiled": (fit_targets, "on")}
 
 
@@ -134,8 +134,8 @@ def bench(key, args, device):
     for name, rs in rates.items():
         med = statistics.median(rs)
         print(f"| {name} | {med:.0f} | {min(rs):.0f}–{max(rs):.0f} | {med / base:.2f}× |")
-    one = statistics.median(rates["compiled, tanh/Adam on 1 thread"])
-    print(f"compiled with tanh/Adam on {elementwise_threads()} thread(s) (this machine's "
+    one = statistics.median(rates["compiled, tanh on 1 thread"])
+    print(f"compiled with tanh on {elementwise_threads()} thread(s) (this machine's "
           f"default) / on 1: {statistics.median(rates['compiled']) / one:.2f}×")
     same = all(torch.equal(a, b) for name in CONTENDERS if name != "v0.2 loop"
                for a, b in zip(final["eager"], final[name]))
