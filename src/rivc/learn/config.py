@@ -99,10 +99,11 @@ class TrainConfig(TaskConfig):
                               "first update; the simulation after "
                               f"{AUTO_MIN_SECONDS:g} s of it; the same numbers either way "
                               "(docs/performance.md)")
-    neurobench: int = _f(0, "every N iterations (and the last), NeuroBench's metrics of θs on up "
-                            "to 256 of the iteration's states in the metrics row (nb_* keys; "
-                            "the neurobench extra, docs/deploy.md); 0 = off", lo=0,
-                         hi=1_000_000)
+    neurobench: int = _f(0, "every N iterations (and the last), NeuroBench's metrics of the "
+                            "policy that collected the iteration's states, on up to 256 of "
+                            "them, in the metrics row (nb_* keys; the neurobench extra, "
+                            "docs/deploy.md); 0 = off", lo=0,
+                         hi=1_000_000, metavar="N")
     rstdp: RSTDPConfig = field(default_factory=RSTDPConfig,
                                metadata={"help": "R-STDP hyperparameters (method r-stdp)"})
 
