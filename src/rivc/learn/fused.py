@@ -482,16 +482,24 @@ def elementwise_threads(setting: str | None = None) -> int:
 
 
 @contextlib.contextmanager
-def _spread(n: int) -> Iterator[None]:
-    """``n`` torch threads for the block when the step runs on one (else unchanged)."""
-    if n <= 1 or torch.get_num_threads() != 1:
+def num_threads(n: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` for the block (unchanged when ``None`` or
+    already ``n``). Not for blocks that start threads: in torch's OpenMP build the setting is
+    also the default of threads not yet started, and the restore reaches only this one."""
+    was = torch.get_num_threads()
+    if n is None or n == was:
         yield
         return
     torch.set_num_threads(n)
     try:
         yield
     finally:
-        torch.set_num_threads(1)
+        torch.set_num_threads(was)
+
+
+def _spread(n: int):
+    """``n`` torch threads for the block when the step runs on one (else unchanged)."""
+    return num_threads(n if n > 1 and torch.get_num_threads() == 1 else None)
 
 
 class CompiledUpdate:

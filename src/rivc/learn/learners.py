@@ -12,7 +12,6 @@ reward-modulated STDP) implement all of it. One update of the gradient learner
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 from collections.abc import Callable
@@ -40,6 +39,7 @@ from rivc.learn.fused import (
     should_compile,
     use_cache_dir,
 )
+from rivc.learn.fused import num_threads as _num_threads
 from rivc.learn.methods import Method, get_method
 from rivc.learn.nets import QNet, cnn, mlp, parse_convs
 from rivc.learn.normalize import normalize
@@ -152,22 +152,6 @@ def update_threads(qnet: QNet, threads: int | None, device: torch.device) -> int
     if threads is not None or device.type != "cpu":
         return threads
     return None if any(isinstance(layer, QConv2d) for layer in qnet.layers) else 1
-
-
-@contextlib.contextmanager
-def _num_threads(n: int | None):
-    """torch's intra-op threads set to ``n`` for the block (unchanged when ``None`` or
-    already ``n``). Not for blocks that start threads: in torch's OpenMP build the setting is
-    also the default of threads not yet started, and the restore reaches only this one."""
-    was = torch.get_num_threads()
-    if n is None or n == was:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(was)
 
 
 def compiled_update(qnet: QNet, opt: torch.optim.Optimizer, compile: str, *, steps: int,
