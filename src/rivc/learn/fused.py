@@ -514,7 +514,8 @@ class CompiledUpdate:
     the compiled step is found).
     """
 
-    def __init__(self, qnet: QNet, opt: torch.optim.Optimizer, *, wait: bool) -> None:
+    def __init__(self, qnet: QNet, opt: torch.optim.Optimizer, *, wait: bool,
+                 spread: int | None = None) -> None:
         self.compiled = _Compiled(qnet)
         self.plan = _layer_plan(qnet)
         self.opt, self.params = opt, list(qnet.parameters())
@@ -523,7 +524,8 @@ class CompiledUpdate:
         self.adam: DirectAdam | None = None
         self.failed = False
         on_cpu = self.params[0].device.type == "cpu"
-        self.spread = elementwise_threads() if on_cpu else 1
+        # threads for tanh θf (elementwise_threads unless given)
+        self.spread = 1 if not on_cpu else spread if spread is not None else elementwise_threads()
 
     def example(self, batch_size: int, obs_shape: tuple, obs_dtype: torch.dtype
                 ) -> list[Tensor]:

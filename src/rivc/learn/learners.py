@@ -155,8 +155,8 @@ def update_threads(qnet: QNet, threads: int | None, device: torch.device) -> int
 
 
 def compiled_update(qnet: QNet, opt: torch.optim.Optimizer, compile: str, *, steps: int,
-                    batch_size: int, obs: torch.Tensor, threads: int | None
-                    ) -> CompiledUpdate | None:
+                    batch_size: int, obs: torch.Tensor, threads: int | None,
+                    fixed_threads: bool = False) -> CompiledUpdate | None:
     """The compiled step an update of ``steps`` steps uses under ``compile``: none with
     ``off``; with ``on`` one that is built (or loaded) before its first step; with ``auto``
     one that is used once it is there: built in the background when this update has
@@ -164,7 +164,8 @@ def compiled_update(qnet: QNet, opt: torch.optim.Optimizer, compile: str, *, ste
     (:meth:`GradientLearner.prepare`)."""
     if check_setting(compile) == "off":
         return None
-    step = CompiledUpdate(qnet, opt, wait=compile == "on")
+    step = CompiledUpdate(qnet, opt, wait=compile == "on",
+                          spread=1 if fixed_threads else None)
     if compile == "auto" and steps >= AUTO_MIN_STEPS:
         step.start(step.example(batch_size, tuple(obs.shape[1:]), obs.dtype), threads)
     return step
@@ -209,12 +210,10 @@ def fit_targets(qnet: QNet, opt: torch.optim.Optimizer, obs: torch.Tensor,
     """
     n, device = len(y), obs.device
     per_epoch = n_minibatches(n, batch_size)
-    asked = threads
+    fixed = threads is not None  # the user's thread count holds for tanh too
     threads = update_threads(qnet, threads, device)
     step = compiled_update(qnet, opt, compile, steps=epochs * per_epoch,
-                           batch_size=batch_size, obs=obs, threads=threads)
-    if step is not None and asked is not None:  # the user's thread count holds throughout
-        step.spread = 1
+                           batch_size=batch_size, obs=obs, threads=threads, fixed_threads=fixed)
     draws = UpdateDraws(n=n, epochs=epochs, steps_per_epoch=per_epoch, seed=seed,
                         device=device)
     layout, ds = noise_layout(qnet), []

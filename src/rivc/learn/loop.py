@@ -72,11 +72,12 @@ def _compiling(learner: Learner) -> bool:
 
 
 def field_metrics(learner: Learner, states: np.ndarray, iteration: int) -> dict:
-    """NeuroBench's metrics of this iteration's θs on the states it collected, every
+    """NeuroBench's metrics of the policy that collected ``states`` (call it before the
+    update), every
     ``cfg.neurobench`` iterations and at the last (:func:`rivc.learn.neurobench.iteration_metrics`,
     with the seconds they took as ``neurobench_s``); nothing when that setting is 0."""
     cfg = learner.cfg
-    every = getattr(cfg, "neurobench", 0)
+    every = cfg.neurobench
     if not every or (iteration % every and iteration != cfg.iterations - 1):
         return {}
     from rivc.learn.neurobench import ITERATION_KEYS, iteration_metrics
